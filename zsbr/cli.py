@@ -1,0 +1,51 @@
+"""The `zsbr` command: one subcommand per job, each registered by its own module.
+
+A command module exposes `register(subparsers, common)`: it adds its parser(s) with
+`parents=[common]` (which gives --warehouse) and `set_defaults(func=run)`, where `run(args)`
+returns an exit code. Heavy imports (torch, tensorflow, robosuite) stay inside `run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from zsbr.errors import ZsbrError
+
+COMMAND_MODULES = (
+    "zsbr.ingest.cli",
+    "zsbr.sql_cli",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="zsbr", description=__doc__.splitlines()[0])
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--warehouse",
+        default=None,
+        help="warehouse directory (default: $ZSBR_WAREHOUSE or ./warehouse)",
+    )
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(subparsers, common)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ZsbrError as exc:
+        print(f"zsbr: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("zsbr: interrupted; the warehouse is unchanged by the unfinished step", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

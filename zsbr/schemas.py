@@ -1,0 +1,110 @@
+"""Table contracts: load schemas/<table>.json and make written tables conform to them.
+
+schemas/ is the source of truth for columns; every writer casts its batches through `conform`.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow as pa
+
+from zsbr.errors import ZsbrError
+
+SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
+
+_SCALARS = {
+    "string": pa.string(),
+    "binary": pa.binary(),
+    "bool": pa.bool_(),
+    "int32": pa.int32(),
+    "int64": pa.int64(),
+    "float32": pa.float32(),
+    "float64": pa.float64(),
+    "timestamp": pa.timestamp("us", tz="UTC"),
+}
+
+
+def arrow_type(spec: str) -> pa.DataType:
+    """'float32' -> float32, 'list<float32>' -> list<float32>, 'array<float32,512>' -> fixed list."""
+    if spec in _SCALARS:
+        return _SCALARS[spec]
+    if spec.startswith("list<") and spec.endswith(">"):
+        return pa.list_(arrow_type(spec[5:-1]))
+    if spec.startswith("array<") and spec.endswith(">"):
+        inner, size = spec[6:-1].rsplit(",", 1)
+        return pa.list_(arrow_type(inner.strip()), int(size))
+    raise ValueError(f"unknown column type {spec!r} in a schema file")
+
+
+@dataclass(frozen=True)
+class TableSchema:
+    table: str
+    version: int
+    grain: str
+    key: tuple[str, ...]
+    columns: tuple[tuple[str, pa.DataType, bool], ...]
+    extra_prefixes: tuple[str, ...]
+    storage: str  # parquet (ingested sources) | duckdb (derived tables in zsbr.duckdb)
+
+    @property
+    def names(self) -> list[str]:
+        return [name for name, _, _ in self.columns]
+
+    def arrow_schema(self) -> pa.Schema:
+        """The declared columns only (extras vary per source)."""
+        return pa.schema([pa.field(n, t, nullable=null) for n, t, null in self.columns])
+
+    def conform(self, table: pa.Table) -> pa.Table:
+        """Cast `table` to the contract: declared columns first, in order, then allowed extras.
+
+        Raises ZsbrError naming the column when a column is missing, has nulls where the contract
+        forbids them, cannot be cast, or is an extra column without an allowed prefix.
+        """
+        present = set(table.column_names)
+        missing = [n for n in self.names if n not in present]
+        if missing:
+            raise ZsbrError(f"{self.table}: missing required column(s) {missing}")
+        extras = [n for n in table.column_names if n not in set(self.names)]
+        bad = [n for n in extras if not n.startswith(self.extra_prefixes or ("\0",))]
+        if bad:
+            raise ZsbrError(
+                f"{self.table}: column(s) {bad} are not in schemas/{self.table}.json "
+                f"(extra columns must start with one of {list(self.extra_prefixes)})"
+            )
+        arrays, fields = [], []
+        for name, typ, nullable in self.columns:
+            column = table.column(name)
+            if not nullable and column.null_count:
+                raise ZsbrError(f"{self.table}.{name}: {column.null_count} null value(s) in a NOT NULL column")
+            try:
+                column = column.cast(typ)
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
+                raise ZsbrError(f"{self.table}.{name}: cannot cast {column.type} to {typ}: {exc}") from exc
+            arrays.append(column)
+            fields.append(pa.field(name, typ, nullable=nullable))
+        for name in extras:
+            arrays.append(table.column(name))
+            fields.append(table.schema.field(name))
+        metadata = {b"zsbr_table": self.table.encode(), b"zsbr_schema_version": str(self.version).encode()}
+        return pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata=metadata))
+
+
+@functools.cache
+def load(table: str) -> TableSchema:
+    path = SCHEMA_DIR / f"{table}.json"
+    if not path.is_file():
+        raise ZsbrError(f"no table contract {path}")
+    spec = json.loads(path.read_text())
+    return TableSchema(
+        table=spec["table"],
+        version=int(spec["version"]),
+        grain=spec["grain"],
+        key=tuple(spec["key"]),
+        columns=tuple((c["name"], arrow_type(c["type"]), bool(c["nullable"])) for c in spec["columns"]),
+        extra_prefixes=tuple(spec.get("extra_columns", {}).get("prefixes", [])),
+        storage=spec["storage"],
+    )
