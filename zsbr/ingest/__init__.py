@@ -1,0 +1,95 @@
+"""Ingestion: every source format becomes the same episodes / steps / frames tables.
+
+`ingest_source` is the one entry point; readers (robomimic.py, rlds.py) know their format and
+yield `Episode`s; writer.py commits them atomically into the warehouse.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from zsbr.errors import ZsbrError
+from zsbr.ingest.writer import SourceWriter, source_id_for
+from zsbr.warehouse import Warehouse, check_identifier
+
+FORMATS = ("robomimic", "rlds")
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """One source to ingest; saved in the partition's _SOURCE.json."""
+
+    format: str  # robomimic (also raw robosuite demo.hdf5) | rlds
+    path: str
+    dataset: str
+    split: str = "train"  # RLDS split
+    episode_prefix: str = ""  # prepended to episode ids, to keep several sources of one dataset apart
+    png_level: int = 0  # zlib level of encoded PNG frames (0: Parquet's zstd compresses them)
+
+    def __post_init__(self):
+        if self.format not in FORMATS:
+            raise ZsbrError(f"unknown source format {self.format!r} (expected one of {FORMATS})")
+        check_identifier(self.dataset, "dataset name")
+        if self.episode_prefix and not all(c.isalnum() or c in "_-." for c in self.episode_prefix):
+            raise ZsbrError(f"episode prefix {self.episode_prefix!r}: use letters, digits, _ - .")
+        if not 0 <= self.png_level <= 9:
+            raise ZsbrError(f"png level {self.png_level} is not in 0..9")
+
+
+@dataclass
+class IngestSummary:
+    dataset: str
+    source_id: str
+    source_format: str
+    counts: dict
+    skipped: list
+    seconds: float
+
+    def __str__(self) -> str:
+        c = self.counts
+        lines = [
+            f"ingested {c['episodes']} episodes, {c['steps']} steps, {c['frames']} frames "
+            f"({c['image_bytes'] / 1e6:.1f} MB of images) into dataset {self.dataset!r} "
+            f"[{self.source_format}, source {self.source_id}] in {self.seconds:.1f} s"
+        ]
+        lines += [f"  skipped: {s}" for s in self.skipped]
+        return "\n".join(lines)
+
+
+def _open_reader(config: IngestConfig):
+    path = Path(config.path)
+    if config.format == "robomimic":
+        from zsbr.ingest.robomimic import RobomimicSource
+
+        return RobomimicSource(path, png_level=config.png_level), source_id_for(path)
+    from zsbr.ingest.rlds import RldsSource
+
+    reader = RldsSource(path, split=config.split)
+    return reader, source_id_for(reader.directory, config.split)
+
+
+def ingest_source(warehouse: Warehouse, config: IngestConfig, progress: bool = True) -> IngestSummary:
+    """Ingest one source; re-ingesting it replaces its earlier rows. Nothing is written on error."""
+    started = time.perf_counter()
+    reader, source_id = _open_reader(config)
+    source = {
+        "source_id": source_id,
+        "source_uri": str(Path(config.path).resolve()),
+        "source_format": reader.format,
+        "config": asdict(config),
+        "skipped": reader.skipped,
+    }
+    try:
+        with SourceWriter(warehouse, config.dataset, source, config.episode_prefix) as writer:
+            bar = tqdm(reader, total=len(reader), unit="ep", desc=f"ingest {config.dataset}", disable=not progress)
+            for episode in bar:
+                writer.add(episode)
+    finally:
+        reader.close()
+    return IngestSummary(
+        config.dataset, source_id, reader.format, writer.counts, list(reader.skipped), time.perf_counter() - started
+    )

@@ -1,0 +1,16 @@
+"""Shared pytest fixtures: a fresh warehouse per test, and the fixture-file factories."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from zsbr.warehouse import Warehouse  # noqa: E402
+
+
+@pytest.fixture
+def warehouse(tmp_path) -> Warehouse:
+    return Warehouse(tmp_path / "warehouse")

@@ -1,0 +1,36 @@
+"""`zsbr ingest robomimic FILE` / `zsbr ingest rlds DIR`: one source into the warehouse."""
+
+from __future__ import annotations
+
+from zsbr import db
+from zsbr.ingest import IngestConfig, ingest_source
+from zsbr.warehouse import Warehouse
+
+
+def register(subparsers, common) -> None:
+    parser = subparsers.add_parser("ingest", help="ingest a source into episodes / steps / frames")
+    formats = parser.add_subparsers(dest="format", required=True, metavar="FORMAT")
+    robomimic = formats.add_parser(
+        "robomimic", parents=[common], help="robomimic HDF5 (or raw robosuite demo.hdf5)"
+    )
+    robomimic.add_argument("path", metavar="FILE")
+    robomimic.add_argument("--png-level", type=int, default=0, help="zlib level of PNG frames (default 0)")
+    rlds = formats.add_parser("rlds", parents=[common], help="an RLDS / tfds dataset directory (e.g. bc_z/0.1.0)")
+    rlds.add_argument("path", metavar="DIR")
+    rlds.add_argument("--split", default="train")
+    for sub in (robomimic, rlds):
+        sub.add_argument("--dataset", required=True, help="dataset name in the warehouse")
+        sub.add_argument("--episode-prefix", default="", help="prefix for episode ids (several sources, one dataset)")
+        sub.set_defaults(func=run)
+
+
+def run(args) -> int:
+    options = {"png_level": args.png_level} if args.format == "robomimic" else {"split": args.split}
+    config = IngestConfig(
+        format=args.format, path=args.path, dataset=args.dataset, episode_prefix=args.episode_prefix, **options
+    )
+    warehouse = Warehouse(args.warehouse)
+    summary = ingest_source(warehouse, config)
+    db.connect(warehouse).close()  # views now include the new source
+    print(summary)
+    return 0
