@@ -65,11 +65,12 @@ def _open_reader(config: IngestConfig):
     if config.format == "robomimic":
         from zsbr.ingest.robomimic import RobomimicSource
 
-        return RobomimicSource(path, png_level=config.png_level), source_id_for(path)
+        return RobomimicSource(path, png_level=config.png_level), source_id_for(path, path.stem)
     from zsbr.ingest.rlds import RldsSource
 
     reader = RldsSource(path, split=config.split)
-    return reader, source_id_for(reader.directory, config.split)
+    name = f"{reader.builder.name}_{reader.builder.version}_{config.split}"
+    return reader, source_id_for(reader.directory, name)
 
 
 def ingest_source(warehouse: Warehouse, config: IngestConfig, progress: bool = True) -> IngestSummary:

@@ -27,6 +27,10 @@ class Episode:
     steps: dict[str, np.ndarray]  # action (T, D) and optional reward/done/is_terminal/state/obs_*/action_*
     fields: dict = field(default_factory=dict)  # episodes columns the source knows (instruction, ...)
     frames: list[Frame] = field(default_factory=list)
+    episode_id: str = ""  # the key in the warehouse (before any --episode-prefix); default source_episode
+
+    def __post_init__(self):
+        self.episode_id = self.episode_id or self.source_episode
 
     @property
     def num_steps(self) -> int:

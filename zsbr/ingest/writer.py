@@ -68,7 +68,7 @@ class SourceWriter:
     def add(self, episode: Episode) -> None:
         if episode.num_steps == 0:
             raise ZsbrError(f"{self.source['source_uri']}: {episode.source_episode} has no steps")
-        episode_id = self.episode_prefix + episode.source_episode
+        episode_id = self.episode_prefix + episode.episode_id
         if episode_id in self._episode_ids:
             raise ZsbrError(f"{self.source['source_uri']}: episode {episode_id!r} appears twice")
         self._episode_ids.add(episode_id)
@@ -168,8 +168,8 @@ class SourceWriter:
                 )
 
 
-def source_id_for(path: Path, extra: str = "") -> str:
-    """A stable id for a source: its name plus a hash of its absolute path (and split)."""
-    digest = hashlib.sha1(f"{path.resolve()}|{extra}".encode()).hexdigest()[:10]
-    stem = re.sub(r"[^A-Za-z0-9_]+", "_", f"{path.stem}_{extra}" if extra else path.stem).strip("_")
+def source_id_for(path: Path, name: str) -> str:
+    """A stable id for a source: a readable name plus a hash of its absolute path and the name."""
+    digest = hashlib.sha1(f"{path.resolve()}|{name}".encode()).hexdigest()[:10]
+    stem = re.sub(r"[^A-Za-z0-9_]+", "_", name).strip("_")
     return f"{stem[:40]}-{digest}"
