@@ -1,0 +1,131 @@
+"""Bad input: a clear one-line error naming the file, exit code 2, and nothing written."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from tests.fixtures.robomimic import write_robomimic_hdf5
+from zsbr.cli import main
+from zsbr.warehouse import Warehouse
+
+
+def run_cli(capsys, *argv) -> tuple[int, str]:
+    code = main(list(argv))
+    return code, capsys.readouterr().err
+
+
+def tree(root) -> list[str]:
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and p.name != "zsbr.duckdb")
+
+
+@pytest.fixture
+def good_file(tmp_path):
+    return write_robomimic_hdf5(tmp_path / "good.hdf5", num_demos=4, cameras=("agentview",))
+
+
+def assert_rejected(capsys, warehouse, argv, *phrases):
+    before = tree(warehouse.root)
+    code, err = run_cli(capsys, *argv, "--warehouse", str(warehouse.root))
+    lines = [line for line in err.splitlines() if line.startswith("zsbr: error:")]
+    assert code == 2, err
+    assert len(lines) == 1, err
+    for phrase in phrases:
+        assert phrase in lines[0], lines[0]
+    assert tree(warehouse.root) == before
+    assert not list((warehouse.root / ".staging").glob("*")) if (warehouse.root / ".staging").exists() else True
+
+
+def test_a_file_that_is_not_hdf5(capsys, warehouse, tmp_path):
+    path = tmp_path / "notes.hdf5"
+    path.write_text("these are not the droids you are looking for\n")
+    assert_rejected(capsys, warehouse, ["ingest", "robomimic", str(path), "--dataset", "demo"], str(path), "not a readable HDF5")
+
+
+def test_a_truncated_hdf5(capsys, warehouse, good_file):
+    data = good_file.read_bytes()
+    good_file.write_bytes(data[: len(data) // 2])
+    assert_rejected(capsys, warehouse, ["ingest", "robomimic", str(good_file), "--dataset", "demo"], str(good_file))
+
+
+def test_a_demo_missing_actions(capsys, warehouse, good_file):
+    with h5py.File(good_file, "a") as f:
+        del f["data/demo_2/actions"]
+    assert_rejected(capsys, warehouse, ["ingest", "robomimic", str(good_file), "--dataset", "demo"], "demo_2", "no 'actions'")
+
+
+def test_obs_whose_length_disagrees_with_actions(capsys, warehouse, good_file):
+    with h5py.File(good_file, "a") as f:
+        obs = f["data/demo_1/obs/robot0_eef_pos"][()]
+        del f["data/demo_1/obs/robot0_eef_pos"]
+        f["data/demo_1/obs/robot0_eef_pos"] = obs[:-1]
+    assert_rejected(
+        capsys, warehouse, ["ingest", "robomimic", str(good_file), "--dataset", "demo"],
+        "demo_1", "obs/robot0_eef_pos has", "but actions has",
+    )
+
+
+def test_an_rlds_directory_without_tfds_metadata(capsys, warehouse, tmp_path):
+    empty = tmp_path / "bc_z" / "0.1.0"
+    empty.mkdir(parents=True)
+    (empty / "bc_z-train.tfrecord-00000-of-00001").write_bytes(b"\0" * 64)
+    assert_rejected(capsys, warehouse, ["ingest", "rlds", str(empty), "--dataset", "bc_z"], str(empty), "features.json")
+
+
+@pytest.mark.parametrize("name", ["../escape", "drop table episodes", "1abc", "", "a" * 65])
+def test_a_dataset_name_that_is_not_a_safe_identifier(capsys, warehouse, good_file, name):
+    assert_rejected(capsys, warehouse, ["ingest", "robomimic", str(good_file), "--dataset", name], "not a safe identifier")
+
+
+def test_a_failure_in_the_middle_of_a_reingest_keeps_the_previous_rows(capsys, warehouse, good_file):
+    assert main(["ingest", "robomimic", str(good_file), "--dataset", "demo", "--warehouse", str(warehouse.root)]) == 0
+    with h5py.File(good_file, "a") as f:  # demos 0-2 still read fine; demo_3 breaks
+        del f["data/demo_3/actions"]
+    assert_rejected(capsys, warehouse, ["ingest", "robomimic", str(good_file), "--dataset", "demo"], "demo_3")
+
+
+def test_a_killed_ingest_leaves_the_warehouse_as_it_was_and_a_rerun_completes(tmp_path, good_file):
+    root = tmp_path / "wh"
+    cmd = [sys.executable, "-m", "zsbr.cli", "ingest", "robomimic", str(good_file), "--dataset", "demo", "--warehouse", str(root)]
+    assert subprocess.run(cmd, capture_output=True).returncode == 0
+    before = tree(root)
+    big = write_robomimic_hdf5(tmp_path / "good.hdf5", num_demos=60, cameras=("agentview",), image_size=96)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    staging = root / ".staging"
+    deadline = time.time() + 60
+    while not (staging.exists() and any(staging.rglob("*.parquet"))) and time.time() < deadline:
+        time.sleep(0.01)
+    assert proc.poll() is None, "ingest finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    Warehouse(root)  # opening recovers: staging is cleared
+    assert tree(root) == before
+    assert subprocess.run(cmd, capture_output=True).returncode == 0
+    import duckdb
+
+    con = duckdb.connect(str(root / "zsbr.duckdb"))
+    assert con.execute("SELECT count(*), count(DISTINCT episode_id) FROM episodes").fetchone() == (60, 60)
+    assert big.exists()
+
+
+def test_recover_puts_back_a_partition_caught_between_the_two_renames_of_a_swap(warehouse, good_file):
+    from zsbr.ingest import IngestConfig, ingest_source
+
+    ingest_source(warehouse, IngestConfig("robomimic", str(good_file), "demo"), progress=False)
+    final = warehouse.source_dirs("demo")[0]
+    files = sorted(p.name for p in final.iterdir())
+    # What _swap leaves if the process dies right after moving the old partition to the trash:
+    trashed = warehouse.root / ".trash" / "interrupted"
+    trashed.mkdir(parents=True)
+    (trashed / "origin.json").write_text(f'{{"final": "{final}"}}')
+    os.rename(final, trashed / "partition")
+    Warehouse(warehouse.root)
+    assert sorted(p.name for p in final.iterdir()) == files
+    assert not any((warehouse.root / ".trash").iterdir())
