@@ -12,13 +12,26 @@ import pyarrow as pa
 
 
 @dataclass
-class Frame:
-    step_index: int
+class FrameBlock:
+    """Encoded frames of one camera: a list of bytes, or an (N, S) uint8 array of N encodings of
+    S bytes each (what the level-0 PNG encoder makes; it becomes an Arrow column without a copy)."""
+
     camera: str
-    image: bytes
+    step_index: np.ndarray
+    images: list[bytes] | np.ndarray
     image_format: str  # png | jpeg
     height: int
     width: int
+
+    def __len__(self) -> int:
+        return len(self.step_index)
+
+    def image_array(self) -> pa.Array:
+        if isinstance(self.images, list):
+            return pa.array(self.images, pa.binary())
+        n, size = self.images.shape
+        offsets = pa.py_buffer((np.arange(n + 1, dtype=np.int64) * size).astype(np.int32))
+        return pa.BinaryArray.from_buffers(pa.binary(), n, [None, offsets, pa.py_buffer(np.ascontiguousarray(self.images))])
 
 
 @dataclass
@@ -26,7 +39,7 @@ class Episode:
     source_episode: str  # the name inside the source: demo_12, train[41]
     steps: dict[str, np.ndarray]  # action (T, D) and optional reward/done/is_terminal/state/obs_*/action_*
     fields: dict = field(default_factory=dict)  # episodes columns the source knows (instruction, ...)
-    frames: list[Frame] = field(default_factory=list)
+    frames: list[FrameBlock] = field(default_factory=list)
     episode_id: str = ""  # the key in the warehouse (before any --episode-prefix); default source_episode
 
     def __post_init__(self):
@@ -74,16 +87,22 @@ def _optional(values, n: int, dtype) -> pa.Array:
     return pa.array(np.asarray(values).reshape(n).astype(dtype))
 
 
-def frames_table(dataset: str, episode_id: str, frames: list[Frame]) -> pa.Table:
+def frames_table(dataset: str, episode_id: str, blocks: list[FrameBlock]) -> pa.Table:
+    n = sum(len(b) for b in blocks)
+
+    def repeat(field: str, typ) -> pa.Array:
+        return pa.array([getattr(b, field) for b in blocks for _ in range(len(b))], typ)
+
+    images = [b.image_array() for b in blocks]
     return pa.table(
         {
-            "dataset": pa.array([dataset] * len(frames), pa.string()),
-            "episode_id": pa.array([episode_id] * len(frames), pa.string()),
-            "step_index": pa.array([f.step_index for f in frames], pa.int32()),
-            "camera": pa.array([f.camera for f in frames], pa.string()),
-            "image": pa.array([f.image for f in frames], pa.binary()),
-            "image_format": pa.array([f.image_format for f in frames], pa.string()),
-            "height": pa.array([f.height for f in frames], pa.int32()),
-            "width": pa.array([f.width for f in frames], pa.int32()),
+            "dataset": pa.array([dataset] * n, pa.string()),
+            "episode_id": pa.array([episode_id] * n, pa.string()),
+            "step_index": pa.array(np.concatenate([b.step_index for b in blocks]) if blocks else [], pa.int32()),
+            "camera": repeat("camera", pa.string()),
+            "image": pa.concat_arrays(images) if images else pa.array([], pa.binary()),
+            "image_format": repeat("image_format", pa.string()),
+            "height": repeat("height", pa.int32()),
+            "width": repeat("width", pa.int32()),
         }
     )

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from zsbr.errors import ZsbrError
-from zsbr.ingest.episode import Episode, Frame
+from zsbr.ingest.episode import Episode, FrameBlock
 
 REQUIRED_FILES = ("features.json", "dataset_info.json")
 SUCCESS_FIELDS = ("observation/episode_success", "episode_success", "success", "is_success")
@@ -143,7 +143,7 @@ class RldsSource:
             raise ZsbrError(f"{self.directory}: episode {name} has no steps")
         paths = list(steps[0])
         columns: dict[str, np.ndarray] = {}
-        frames: list[Frame] = []
+        frames: list[FrameBlock] = []
         instruction = None
         action_parts = sorted(p for p in paths if p == "action" or p.startswith("action/"))
         if not action_parts:
@@ -153,9 +153,11 @@ class RldsSource:
             if path in self.image_paths:
                 camera = _column(path.removeprefix("observation/"))
                 height, width = self.image_paths[path][:2]
-                frames.extend(
-                    Frame(t, camera, bytes(v), _image_format(bytes(v)), height, width) for t, v in enumerate(values)
-                )
+                images = [bytes(v) for v in values]
+                formats = {_image_format(image) for image in images}
+                if len(formats) != 1:
+                    raise ZsbrError(f"{self.directory}: episode {name}: {path} mixes image formats {sorted(formats)}")
+                frames.append(FrameBlock(camera, np.arange(len(images)), images, formats.pop(), height, width))
             elif path in self.text_paths:
                 if any(word in path for word in ("instruction", "language")) and instruction is None:
                     instruction = _text(values[0])

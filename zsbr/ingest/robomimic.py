@@ -14,8 +14,8 @@ import h5py
 import numpy as np
 
 from zsbr.errors import ZsbrError
-from zsbr.ingest.episode import Episode, Frame
-from zsbr.ingest.png import encode_png
+from zsbr.ingest.episode import Episode, FrameBlock
+from zsbr.ingest.png import encode_png_stack
 
 IMAGE_SUFFIX = "_image"
 
@@ -100,12 +100,12 @@ class RobomimicSource:
         for name, column in (("rewards", "reward"), ("dones", "done"), ("states", "state")):
             if name in group:
                 steps[column] = read(name)
-        frames: list[Frame] = []
+        frames: list[FrameBlock] = []
         for key in sorted(group["obs"]) if "obs" in group else []:
             values = read(f"obs/{key}")
             if _is_image(values):
                 camera = key[: -len(IMAGE_SUFFIX)] if key.endswith(IMAGE_SUFFIX) else key
-                frames.extend(self._frames(camera, range(n), values))
+                frames.append(self._frames(camera, np.arange(n), values))
             elif values.ndim <= 2:
                 steps[f"obs_{key}"] = values
             else:
@@ -113,11 +113,11 @@ class RobomimicSource:
         frames.extend(self._rendered_frames(where, group, n))
         return Episode(source_episode=demo, steps=steps, frames=frames, fields=self._fields(demo, group, steps))
 
-    def _rendered_frames(self, where: str, group: h5py.Group, n: int) -> list[Frame]:
+    def _rendered_frames(self, where: str, group: h5py.Group, n: int) -> list[FrameBlock]:
         """Frames rendered at chosen steps only (`zsbr render`): frames/<camera>_image + _step_index."""
         if "frames" not in group:
             return []
-        frames: list[Frame] = []
+        frames: list[FrameBlock] = []
         for key in sorted(group["frames"]):
             if not key.endswith(IMAGE_SUFFIX):
                 continue
@@ -131,15 +131,13 @@ class RobomimicSource:
                 raise ZsbrError(f"{where}: frames/{key} and {index_key} disagree or are not uint8 images")
             if len(step_index) and (step_index.min() < 0 or step_index.max() >= n):
                 raise ZsbrError(f"{where}: {index_key} has steps outside 0..{n - 1}")
-            frames.extend(self._frames(camera, step_index, images))
+            frames.append(self._frames(camera, step_index, images))
         return frames
 
-    def _frames(self, camera: str, step_index, images: np.ndarray) -> list[Frame]:
+    def _frames(self, camera: str, step_index: np.ndarray, images: np.ndarray) -> FrameBlock:
         height, width = images.shape[1:3]
-        return [
-            Frame(int(step), camera, encode_png(image, self.png_level), "png", height, width)
-            for step, image in zip(step_index, images)
-        ]
+        encoded = encode_png_stack(images, self.png_level)
+        return FrameBlock(camera, np.asarray(step_index), encoded, "png", height, width)
 
     def _fields(self, demo: str, group: h5py.Group, steps: dict) -> dict:
         fields = {

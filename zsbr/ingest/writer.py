@@ -11,6 +11,7 @@ import datetime as dt
 import hashlib
 import json
 import re
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import pyarrow as pa
@@ -21,10 +22,15 @@ from zsbr.errors import ZsbrError
 from zsbr.ingest.episode import Episode, frames_table, steps_table
 from zsbr.warehouse import FORMAT_VERSION, MANIFEST_FILE, SOURCE_TABLES, Warehouse
 
-FLUSH_STEPS = 50_000  # rows buffered before a row group is written
-FLUSH_FRAME_BYTES = 128 << 20
+FLUSH_STEPS = 20_000  # rows buffered before a row group is written
+FLUSH_FRAME_BYTES = 64 << 20
 # Frames hold PNG written at zlib level 0 by default: Parquet's zstd does the compressing.
-PARQUET_OPTIONS = {"compression": "zstd", "compression_level": 1}
+# Min/max statistics of image bytes are useless and cost a pass over them.
+PARQUET_OPTIONS = {
+    "compression": "zstd",
+    "compression_level": 1,
+    "write_statistics": ["dataset", "episode_id", "step_index", "camera"],
+}
 
 
 class SourceWriter:
@@ -43,6 +49,10 @@ class SourceWriter:
         self._buffered_steps = 0
         self._buffered_frame_bytes = 0
         self._writers: dict[str, pq.ParquetWriter] = {}
+        # Parquet writes (compression, I/O) run beside the reading and encoding of the next chunk;
+        # at most one chunk waits, so memory stays bounded.
+        self._io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="zsbr-parquet")
+        self._pending: Future | None = None
         self._ingested_at = dt.datetime.now(dt.timezone.utc)
 
     def __enter__(self) -> "SourceWriter":
@@ -55,11 +65,11 @@ class SourceWriter:
             if exc_type is None:
                 self._finish()
         except BaseException as error:
-            self._close_writers()
+            self._abandon()
             self._partition.__exit__(type(error), error, error.__traceback__)
             raise
         if exc_type is not None:
-            self._close_writers()
+            self._abandon()
             self._partition.__exit__(exc_type, exc, tb)
             return False
         self._partition.__exit__(None, None, None)
@@ -104,10 +114,23 @@ class SourceWriter:
         self._buffers[table].append(rows)
 
     def _flush(self) -> None:
+        chunk = {}
         for table, parts in self._buffers.items():
-            if not parts:
-                continue
-            rows = schemas.load(table).conform(pa.concat_tables(parts, promote_options="permissive"))
+            if parts:
+                chunk[table] = schemas.load(table).conform(pa.concat_tables(parts, promote_options="permissive"))
+                parts.clear()
+        self._buffered_steps = 0
+        self._buffered_frame_bytes = 0
+        self._wait()
+        self._pending = self._io.submit(self._write_chunk, chunk)
+
+    def _wait(self) -> None:
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending.result()  # re-raises a failed write here
+
+    def _write_chunk(self, chunk: dict[str, pa.Table]) -> None:
+        for table, rows in chunk.items():
             writer = self._writers.get(table)
             if writer is None:
                 writer = pq.ParquetWriter(self.staging / f"{table}.parquet", rows.schema, **PARQUET_OPTIONS)
@@ -122,13 +145,23 @@ class SourceWriter:
             self.counts[table] += rows.num_rows
             if table == "frames":
                 self.counts["image_bytes"] += rows.column("image").nbytes
-            parts.clear()
-        self._buffered_steps = 0
-        self._buffered_frame_bytes = 0
 
     def _close_writers(self) -> None:
+        self._wait()
+        self._io.shutdown(wait=True)
         for writer in self._writers.values():
             writer.close()
+        self._writers.clear()
+
+    def _abandon(self) -> None:
+        """After an error: stop the writer thread and close files; the staging dir is deleted next."""
+        self._io.shutdown(wait=True, cancel_futures=True)
+        self._pending = None
+        for writer in self._writers.values():
+            try:
+                writer.close()
+            except OSError:
+                pass  # the partition is being thrown away; the original error is what matters
         self._writers.clear()
 
     def _finish(self) -> None:
