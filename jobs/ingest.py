@@ -36,11 +36,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
     parser.add_argument("--warehouse", default=None)
+    parser.add_argument("--force", action="store_true", help="re-ingest sources that are unchanged")
     args = parser.parse_args(argv)
     try:
         configs = load_sources(args.config)
         warehouse = Warehouse(args.warehouse)
-        summaries = [ingest_source(warehouse, config) for config in configs]
+        summaries = [ingest_source(warehouse, config, force=args.force) for config in configs]
         db.connect(warehouse).close()
     except ZsbrError as exc:
         print(f"ingest: error: {exc}", file=sys.stderr)

@@ -16,8 +16,9 @@ from zsbr import db
 from zsbr.ingest import IngestConfig, ingest_source
 
 
-def ingest(warehouse, path, dataset="demo", **options):
-    return ingest_source(warehouse, IngestConfig("robomimic", str(path), dataset, **options), progress=False)
+def ingest(warehouse, path, dataset="demo", force=False, **options):
+    config = IngestConfig("robomimic", str(path), dataset, **options)
+    return ingest_source(warehouse, config, progress=False, force=force)
 
 
 @pytest.fixture
@@ -127,7 +128,7 @@ def test_reingesting_a_file_replaces_its_rows(warehouse, robomimic_file):
     con = db.connect(warehouse)
     before = con.execute("SELECT count(*) FROM steps").fetchone()[0]
     con.close()
-    ingest(warehouse, robomimic_file)
+    assert not ingest(warehouse, robomimic_file, force=True).up_to_date
     con = db.connect(warehouse)
     assert con.execute("SELECT count(*) FROM steps").fetchone()[0] == before
     assert con.execute("SELECT count(*), count(DISTINCT episode_id) FROM episodes").fetchone() == (5, 5)
@@ -155,3 +156,16 @@ def test_a_multi_chunk_source_streams_in_several_row_groups(warehouse, tmp_path,
     steps = pq.ParquetFile(warehouse.source_dirs("demo")[0] / "steps.parquet")
     assert steps.metadata.num_row_groups > 1
     assert steps.metadata.num_rows == summary.counts["steps"] == summary.counts["frames"]
+
+
+def test_an_unchanged_source_is_skipped_and_a_changed_one_reingested(warehouse, tmp_path):
+    path = write_robomimic_hdf5(tmp_path / "a.hdf5", num_demos=2, cameras=())
+    first = ingest(warehouse, path)
+    again = ingest(warehouse, path)
+    assert not first.up_to_date and again.up_to_date and again.counts == first.counts
+    assert "up to date" in str(again)
+    write_robomimic_hdf5(path, num_demos=3, cameras=())
+    changed = ingest(warehouse, path)
+    assert not changed.up_to_date and changed.counts["episodes"] == 3
+    forced = ingest_source(warehouse, IngestConfig("robomimic", str(path), "demo"), progress=False, force=True)
+    assert not forced.up_to_date

@@ -6,6 +6,7 @@ yield `Episode`s; writer.py commits them atomically into the warehouse.
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -14,7 +15,7 @@ from tqdm import tqdm
 
 from zsbr.errors import ZsbrError
 from zsbr.ingest.writer import SourceWriter, source_id_for
-from zsbr.warehouse import Warehouse, check_identifier
+from zsbr.warehouse import FORMAT_VERSION, MANIFEST_FILE, Warehouse, check_identifier
 
 FORMATS = ("robomimic", "rlds")
 
@@ -48,9 +49,15 @@ class IngestSummary:
     counts: dict
     skipped: list
     seconds: float
+    up_to_date: bool = False  # nothing was done: the source was already ingested as it is
 
     def __str__(self) -> str:
         c = self.counts
+        if self.up_to_date:
+            return (
+                f"up to date: dataset {self.dataset!r} source {self.source_id} "
+                f"({c['episodes']} episodes, {c['steps']} steps, {c['frames']} frames; --force re-ingests)"
+            )
         lines = [
             f"ingested {c['episodes']} episodes, {c['steps']} steps, {c['frames']} frames "
             f"({c['image_bytes'] / 1e6:.1f} MB of images) into dataset {self.dataset!r} "
@@ -73,8 +80,33 @@ def _open_reader(config: IngestConfig):
     return reader, source_id_for(reader.directory, name)
 
 
-def ingest_source(warehouse: Warehouse, config: IngestConfig, progress: bool = True) -> IngestSummary:
-    """Ingest one source; re-ingesting it replaces its earlier rows. Nothing is written on error."""
+def fingerprint(path: Path) -> dict:
+    """Size and modification time of a source file (or of every file of a source directory)."""
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    stats = [p.stat() for p in files]
+    return {"files": len(files), "bytes": sum(s.st_size for s in stats), "mtime_ns": max(s.st_mtime_ns for s in stats)}
+
+
+def _up_to_date(warehouse: Warehouse, config: IngestConfig, source: dict) -> IngestSummary | None:
+    """The committed partition, if it was made from this very source with this config."""
+    manifest_path = warehouse.source_dir(config.dataset, source["source_id"]) / MANIFEST_FILE
+    if not manifest_path.is_file():
+        return None
+    manifest = json.loads(manifest_path.read_text())
+    same = all(manifest.get(k) == source[k] for k in ("config", "fingerprint", "source_format"))
+    if not same or manifest.get("format_version") != FORMAT_VERSION:
+        return None
+    return IngestSummary(config.dataset, source["source_id"], source["source_format"], manifest["counts"], [], 0.0, True)
+
+
+def ingest_source(
+    warehouse: Warehouse, config: IngestConfig, progress: bool = True, force: bool = False
+) -> IngestSummary:
+    """Ingest one source; re-ingesting it replaces its earlier rows. Nothing is written on error.
+
+    A source already ingested with the same config from the same unchanged file is skipped
+    (`force` re-ingests it anyway).
+    """
     started = time.perf_counter()
     reader, source_id = _open_reader(config)
     source = {
@@ -82,8 +114,13 @@ def ingest_source(warehouse: Warehouse, config: IngestConfig, progress: bool = T
         "source_uri": str(Path(config.path).resolve()),
         "source_format": reader.format,
         "config": asdict(config),
+        "fingerprint": fingerprint(Path(config.path).resolve()),
         "skipped": reader.skipped,
     }
+    current = None if force else _up_to_date(warehouse, config, source)
+    if current is not None:
+        reader.close()
+        return current
     try:
         with SourceWriter(warehouse, config.dataset, source, config.episode_prefix) as writer:
             bar = tqdm(reader, total=len(reader), unit="ep", desc=f"ingest {config.dataset}", disable=not progress)

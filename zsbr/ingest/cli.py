@@ -21,6 +21,7 @@ def register(subparsers, common) -> None:
     for sub in (robomimic, rlds):
         sub.add_argument("--dataset", required=True, help="dataset name in the warehouse")
         sub.add_argument("--episode-prefix", default="", help="prefix for episode ids (several sources, one dataset)")
+        sub.add_argument("--force", action="store_true", help="re-ingest even if the source is unchanged")
         sub.set_defaults(func=run)
 
 
@@ -30,7 +31,7 @@ def run(args) -> int:
         format=args.format, path=args.path, dataset=args.dataset, episode_prefix=args.episode_prefix, **options
     )
     warehouse = Warehouse(args.warehouse)
-    summary = ingest_source(warehouse, config)
+    summary = ingest_source(warehouse, config, force=args.force)
     db.connect(warehouse).close()  # views now include the new source
     print(summary)
     return 0
