@@ -9,9 +9,13 @@ INSTALLED := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export TF_CPP_MIN_LOG_LEVEL ?= 2
 
-.PHONY: install test test-all demo demo-data ingest bench clean-demo
+.PHONY: install system-deps test test-all demo ingest embed models-tiny bench bench-ingest bench-embed bench-retrieve bench-train
 
 install: $(INSTALLED)
+
+# Headless Chromium renders the retrieval report in tests/retrieve/test_report.py (Debian package).
+system-deps:
+	@command -v chromium >/dev/null || (apt-get update && apt-get install -y --no-install-recommends chromium)
 
 $(INSTALLED): pyproject.toml Makefile
 	python3 -m venv $(VENV)
@@ -23,17 +27,37 @@ $(INSTALLED): pyproject.toml Makefile
 	$(PIP) install -e '.[test]'
 	touch $@
 
-test: install
+test: install system-deps
 	$(VENV)/bin/pytest -m "not slow" -q
 
-test-all: install
+test-all: install system-deps
 	$(VENV)/bin/pytest -q
 
+# `make ingest embed`: the user's whole batch run over jobs/ingest.toml and jobs/embed.toml.
 ingest: install
 	$(PY) jobs/ingest.py --config jobs/ingest.toml
 
-bench: install
+embed: install
+	$(PY) jobs/embed.py --config jobs/embed.toml
+
+models-tiny: install
+	$(ZSBR) models tiny --out .models/tiny
+
+# Benchmarks: random-weight default-size models measure speed only. The whole set takes about an
+# hour on 2 cores (embed ~30 min); run one with e.g. `make bench-embed`.
+bench: bench-ingest bench-embed bench-retrieve bench-train
+
+bench-ingest: install
 	$(PY) bench/ingest.py
+
+bench-embed: install
+	$(PY) bench/embed.py --frames 32 --bf16-frames 4
+
+bench-retrieve: install
+	$(PY) bench/retrieve.py
+
+bench-train: install
+	$(PY) bench/train.py
 
 demo: install
 	$(PY) jobs/demo.py

@@ -7,29 +7,15 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tomllib
 from pathlib import Path
 
 from zsbr import db
 from zsbr.errors import ZsbrError
 from zsbr.ingest import IngestConfig, ingest_source
+from zsbr.jobs_config import load_entries
 from zsbr.warehouse import Warehouse
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "ingest.toml"
-
-
-def load_sources(path: Path) -> list[IngestConfig]:
-    try:
-        spec = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ZsbrError(f"jobs config {path}: {exc}") from exc
-    sources = spec.get("source", [])
-    if not sources:
-        raise ZsbrError(f"jobs config {path}: no [[source]] entries")
-    try:
-        return [IngestConfig(**source) for source in sources]
-    except TypeError as exc:
-        raise ZsbrError(f"jobs config {path}: {exc}") from exc
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--force", action="store_true", help="re-ingest sources that are unchanged")
     args = parser.parse_args(argv)
     try:
-        configs = load_sources(args.config)
+        configs, _ = load_entries(args.config, "source", IngestConfig)
         warehouse = Warehouse(args.warehouse)
         summaries = [ingest_source(warehouse, config, force=args.force) for config in configs]
         db.connect(warehouse).close()

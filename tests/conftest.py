@@ -8,6 +8,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from tests.fixtures.models import tiny_models  # noqa: E402,F401  (session-scoped tiny CLIP/OWL-ViT/OWLv2)
 from zsbr.warehouse import Warehouse  # noqa: E402
 
 

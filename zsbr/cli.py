@@ -17,6 +17,12 @@ from zsbr.errors import ZsbrError
 COMMAND_MODULES = (
     "zsbr.ingest.cli",
     "zsbr.sql_cli",
+    "zsbr.sim.cli",
+    "zsbr.models.cli",
+    "zsbr.embed.cli",
+    "zsbr.train.cli",
+    "zsbr.evaluate.cli",
+    "zsbr.retrieve.cli",
 )
 
 

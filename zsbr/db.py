@@ -7,6 +7,7 @@ layered views of sql/.
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import duckdb
@@ -60,6 +61,33 @@ def ensure_table(con: duckdb.DuckDBPyConnection, table: str) -> None:
     )
     key = ", ".join(f'"{k}"' for k in spec.key)
     con.execute(f'CREATE TABLE IF NOT EXISTS "{table}" ({columns}, PRIMARY KEY ({key}))')
+
+
+@contextlib.contextmanager
+def transaction(con: duckdb.DuckDBPyConnection):
+    """All or nothing: a crash or an error inside leaves no half-written rows."""
+    con.execute("BEGIN TRANSACTION")
+    try:
+        yield con
+    except BaseException:
+        con.execute("ROLLBACK")
+        raise
+    con.execute("COMMIT")
+
+
+def insert(con: duckdb.DuckDBPyConnection, table: str, rows: list[dict] | pa.Table, conflict: str = "") -> int:
+    """INSERT rows conformed to schemas/<table>.json; `conflict` is an ON CONFLICT clause.
+
+    Returns the number of rows DuckDB inserted.
+    """
+    if not isinstance(rows, pa.Table):
+        rows = pa.Table.from_pylist(rows)
+    rows = schemas.load(table).conform(rows)
+    con.register("zsbr_new_rows", rows)
+    try:
+        return con.execute(f'INSERT INTO "{table}" SELECT * FROM zsbr_new_rows {conflict}').fetchall()[0][0]
+    finally:
+        con.unregister("zsbr_new_rows")
 
 
 def _source_view_sql(warehouse: Warehouse, table: str) -> str:

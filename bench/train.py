@@ -1,0 +1,129 @@
+"""Benchmark BC-RNN-GMM training and rollouts on this machine at the default config.
+
+    .venv/bin/python bench/train.py [--steps 30] [--threads N] [--rollout-steps 200]
+
+Training: the shipped config (2x400 LSTM, 5-mode GMM, batch 100 x 10 steps) on a synthetic
+robomimic-format dataset (NutAssembly's low-dim widths: 23 obs dims, 7 action dims) ingested into
+a temporary warehouse, so batches come from the real Parquet reader and sequence sampler.
+Rollouts: the same policy acting in robosuite NutAssemblySquare (no cameras), one process.
+Peak memory is the process's maximum resident set size after each phase.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
+from zsbr.ingest import IngestConfig, ingest_source  # noqa: E402
+from zsbr.train.config import build_config  # noqa: E402
+from zsbr.train.policy import BCRNNGMM  # noqa: E402
+from zsbr.train.selection import select  # noqa: E402
+from zsbr.train.sequences import SequenceDataset  # noqa: E402
+from zsbr.train.steps import StepsReader  # noqa: E402
+from zsbr.warehouse import Warehouse  # noqa: E402
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def bench_training(root: Path, steps: int, warmup: int, episodes: int, length: int) -> dict:
+    warehouse = Warehouse(root / "warehouse")
+    path = write_robomimic_hdf5(root / "bench.hdf5", lengths=[length] * episodes, cameras=(), state_dim=10)
+    ingest_source(warehouse, IngestConfig(format="robomimic", path=str(path), dataset="bench"), progress=False)
+    config = build_config("bench", "all", steps=steps)
+    selection = select(warehouse, "bench", "all")
+    reader = StepsReader(warehouse, "bench", config.data.obs_keys)
+    started = time.perf_counter()
+    data = SequenceDataset(reader, selection.num_steps, config.data.seq_length, config.optim.batch_size,
+                           config.data.max_resident_steps)
+    batches = list(data.epoch(np.random.default_rng(0)))
+    data_s = time.perf_counter() - started
+    policy = BCRNNGMM(data.obs_dims, data.action_dim, config.policy)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=config.optim.lr)
+    timed = 0.0
+    for i in range(warmup + steps):
+        batch = batches[i % len(batches)]
+        t = time.perf_counter()
+        loss = policy.loss(torch.from_numpy(batch.obs), torch.from_numpy(batch.actions))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if i >= warmup:
+            timed += time.perf_counter() - t
+    batch_size = config.optim.batch_size
+    return {
+        "dataset_steps": data.num_samples,
+        "first_epoch_read_and_batch_s": round(data_s, 3),
+        "sampler_batches_per_s": round(len(batches) / data_s, 1),
+        "grad_steps": steps,
+        "grad_steps_per_s": round(steps / timed, 3),
+        "samples_per_s": round(steps * batch_size / timed, 1),
+        "sequence_steps_per_s": round(steps * batch_size * config.data.seq_length / timed, 1),
+        "parameters": sum(p.numel() for p in policy.parameters()),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+    }, policy, config
+
+
+def bench_rollout(policy: BCRNNGMM, config, steps: int) -> dict:
+    from zsbr.evaluate.agent import Agent
+    from zsbr.evaluate.env import make_env, observation
+    from zsbr.sim.envs import env_args, sim_task
+    from zsbr.train.checkpoint import Checkpoint
+    from zsbr.train.normalize import ObsNormalizer
+
+    env = make_env(env_args(sim_task("nut_assembly")))
+    agent = Agent(Checkpoint(config, policy.eval(), ObsNormalizer(), {"step": 0}, {}))
+    raw = env.reset()
+    policy_s = 0.0
+    started = time.perf_counter()
+    for _ in range(steps):
+        t = time.perf_counter()
+        action = agent.act(observation(raw, agent.obs_keys))
+        policy_s += time.perf_counter() - t
+        raw, _, _, _ = env.step(action)
+    total = time.perf_counter() - started
+    env.close()
+    return {
+        "rollout_steps": steps,
+        "rollout_steps_per_s": round(steps / total, 2),
+        "policy_ms_per_step": round(1000 * policy_s / steps, 2),
+        "env_ms_per_step": round(1000 * (total - policy_s) / steps, 2),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=30, help="timed gradient steps")
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--episode-length", type=int, default=150)
+    parser.add_argument("--rollout-steps", type=int, default=200)
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        train, policy, config = bench_training(Path(tmp), args.steps, args.warmup, args.episodes, args.episode_length)
+    rollout = bench_rollout(policy, config, args.rollout_steps)
+    print(json.dumps({"torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "train": train,
+                      "rollout": rollout}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,108 @@
+"""`make demo`: the whole pipeline on the embedded default data.
+
+    generate (scripted robosuite episodes, last frames rendered at 256 px)
+    -> ingest (jobs/ingest.toml) -> embed (jobs/embed.toml) -> retrieve the catalog tasks
+    -> report (reports/<task>.html)
+
+Each catalog task (can_pick, nut_assembly, office: the paper's Table 1) is retrieved on the
+dataset of the same name. Every step is idempotent: a rerun regenerates nothing that exists,
+re-ingests nothing unchanged and recomputes no cached embedding. Where the hub cannot be reached,
+embed falls back to tiny random models and the output says that the scores are meaningless.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import embed as embed_job  # jobs/embed.py (this script's folder is on sys.path)
+import ingest as ingest_job  # jobs/ingest.py
+
+from zsbr import db
+from zsbr.cli import main as zsbr
+from zsbr.embed import run_embed
+from zsbr.errors import ZsbrError
+from zsbr.warehouse import Warehouse
+
+ROOT = Path(__file__).resolve().parent.parent
+TASKS = ("can_pick", "nut_assembly", "office")
+TINY_WARNING = (
+    "NOTE: these scores come from TINY RANDOM-WEIGHT models (no model hub is reachable here): they\n"
+    "      are meaningless and only show the pipeline working. With the hub (or local copies of\n"
+    "      google/owlvit-base-patch32 and openai/clip-vit-base-patch32) the same commands use the real models."
+)
+
+
+def step(title: str) -> None:
+    print(f"\n=== {title}", flush=True)
+
+
+def check(code: int, what: str) -> None:
+    if code:
+        raise ZsbrError(f"demo: {what} failed (exit code {code})")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=ROOT / "data" / "demo")
+    parser.add_argument("--reports", type=Path, default=ROOT / "reports")
+    parser.add_argument("--episodes", type=int, default=20, help="per task")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--warehouse", default=None)
+    args = parser.parse_args(argv)
+    warehouse_flag = ["--warehouse", args.warehouse] if args.warehouse else []
+    try:
+        step("generate: scripted robosuite episodes, half successes and half failures by design")
+        if all((args.data / f"{task}.hdf5").is_file() for task in TASKS):
+            print(f"{args.data}: already generated (delete it to regenerate)")
+        else:
+            check(zsbr(["generate", "demo", "--out", str(args.data), "--episodes", str(args.episodes),
+                        "--workers", str(args.workers)]), "generate")
+
+        step("ingest: jobs/ingest.toml")
+        check(ingest_job.main(["--config", str(ingest_job.DEFAULT_CONFIG), *warehouse_flag]), "ingest")
+
+        step("embed: jobs/embed.toml (detector candidates, crops, CLIP embeddings, once per frame)")
+        warehouse = Warehouse(args.warehouse)
+        runs, fallback = embed_job.load_runs(embed_job.DEFAULT_CONFIG)
+        models = {}
+        for config in runs:
+            config = embed_job.with_fallback(config, fallback)
+            print(run_embed(warehouse, config), flush=True)
+            models[config.dataset] = ["--detector", config.detector, "--clip", config.clip]
+
+        step("retrieve: the catalog tasks, each on its dataset")
+        for task in TASKS:
+            check(zsbr(["retrieve", task, "--dataset", task, "--metrics", *models[task], *warehouse_flag]), f"retrieve {task}")
+
+        step("report")
+        args.reports.mkdir(parents=True, exist_ok=True)
+        for task in TASKS:
+            out = args.reports / f"{task}.html"
+            check(zsbr(["report", task, "--dataset", task, "--out", str(out), *warehouse_flag]), f"report {task}")
+
+        step("summary: task_retrieval_metrics")
+        con = db.connect(warehouse)
+        con.sql(
+            "SELECT task, dataset, count_episodes, count_successes, count_retrieved,"
+            " round(accuracy, 3) AS accuracy, round(precision, 3) AS precision, round(recall, 3) AS recall,"
+            " round(f1, 3) AS f1 FROM task_retrieval_metrics WHERE task = dataset ORDER BY task"
+        ).show(max_width=200)
+        tiny = con.execute(
+            "SELECT bool_or(is_tiny_random) FROM models WHERE model_key IN "
+            "(SELECT detector_key FROM retrievals UNION SELECT clip_key FROM retrievals)"
+        ).fetchone()[0]
+        con.close()
+    except ZsbrError as exc:
+        print(f"demo: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"\nreports: {', '.join(str(args.reports / f'{t}.html') for t in TASKS)}")
+    print('query it: .venv/bin/zsbr sql "SELECT task, episode_id, margin, retrieved FROM retrievals"')
+    if tiny:
+        print("\n" + TINY_WARNING)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

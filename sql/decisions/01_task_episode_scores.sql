@@ -1,0 +1,67 @@
+-- task_episode_scores: one row per (task, detector_key, clip_key, dataset, episode_id, camera).
+-- The decision per episode by the task's frame rule over its window of cached frames:
+-- margin = the last frame's (last), the mean (mean_last:N) or the max (max) of the counted
+-- frames' margins (all window frames' when none counts, for inspection only);
+-- retrieved = some frame counts, no needed embedding is missing, and margin > 0; detected = the
+-- object was found in some window frame (both named as in schemas/retrievals.json).
+-- is_complete is false where a needed embedding is missing (see task_missing_crops); margin is
+-- then NULL: the decision is not guessed.
+CREATE OR REPLACE VIEW task_episode_scores AS
+WITH window_frames AS (
+    SELECT * FROM task_frame_scores WHERE is_in_window
+),
+
+task_settings AS (
+    SELECT name AS task, frame_rule FROM tasks
+),
+
+episode_frames AS (
+    SELECT
+        task, detector_key, clip_key, dataset, episode_id, camera,
+        count(*) AS count_frames,
+        count(*) FILTER (WHERE is_counted) AS count_counted_frames,
+        count(*) FILTER (WHERE is_counted AND NOT is_embed_cached) AS count_missing_embeds,
+        count(*) FILTER (WHERE is_crop_cached) AS count_frames_crop_cached,
+        bool_or(is_detected) AS is_detected,
+        min(step_index) AS first_step_index,
+        max(step_index) AS last_step_index,
+        avg(margin) FILTER (WHERE is_counted) AS mean_counted_margin,
+        max(margin) FILTER (WHERE is_counted) AS max_counted_margin,
+        avg(margin) AS mean_margin,
+        max(margin) AS max_margin
+    FROM window_frames
+    GROUP BY task, detector_key, clip_key, dataset, episode_id, camera
+),
+
+margins AS (
+    SELECT
+        episode_frames.*,
+        task_settings.frame_rule,
+        CASE
+            WHEN count_missing_embeds > 0 THEN NULL
+            WHEN task_settings.frame_rule = 'max' THEN coalesce(max_counted_margin, max_margin)
+            ELSE coalesce(mean_counted_margin, mean_margin)
+        END AS margin
+    FROM episode_frames
+    JOIN task_settings ON task_settings.task = episode_frames.task
+)
+
+SELECT
+    task,
+    detector_key,
+    clip_key,
+    dataset,
+    episode_id,
+    camera,
+    frame_rule,
+    count_frames,
+    count_counted_frames,
+    count_missing_embeds,
+    count_frames_crop_cached,
+    first_step_index,
+    last_step_index,
+    is_detected AS detected,
+    count_missing_embeds = 0 AS is_complete,
+    margin,
+    coalesce(count_counted_frames > 0 AND count_missing_embeds = 0 AND margin > 0, false) AS retrieved
+FROM margins;

@@ -1,0 +1,55 @@
+"""Embed test fixtures: tiny models, a warehouse with ingested robomimic frames, forward counting."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import pytest
+
+from tests.embed.helpers import ingest
+from zsbr.embed.config import EmbedConfig
+from zsbr.embed.job import build_models
+
+
+@pytest.fixture
+def ingested(warehouse, tmp_path):
+    """A warehouse with dataset `demo`: 3 episodes (LENGTHS steps), camera agentview, 48 px."""
+    return ingest(warehouse, tmp_path)
+
+
+@pytest.fixture
+def tiny_config(tiny_models):
+    def make(**overrides) -> EmbedConfig:
+        fields = dict(dataset="demo", detector=tiny_models["owlvit"], clip=tiny_models["clip"], batch_size=4)
+        return EmbedConfig(**{**fields, **overrides})
+
+    return make
+
+
+class ForwardCounter:
+    """A model builder for run_embed that counts every module forward of the models it builds."""
+
+    def __init__(self):
+        self.calls = Counter()
+        self.builds = []
+
+    def __call__(self, config, need_detector):
+        detector, clip = build_models(config, need_detector)
+        self.builds.append(need_detector)
+        for name, loaded in (("detector", detector), ("clip", clip)):
+            if loaded is not None:
+                for module in loaded.model.modules():
+                    module.register_forward_hook(lambda *_, name=name: self.calls.update([name]))
+        return detector, clip
+
+
+@pytest.fixture
+def counter():
+    return ForwardCounter()
+
+
+@pytest.fixture
+def warehouse_factory(tmp_path):
+    from zsbr.warehouse import Warehouse
+
+    return lambda name: Warehouse(tmp_path / name)

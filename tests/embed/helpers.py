@@ -1,0 +1,49 @@
+"""Helpers of the embed tests: ingest a fixture dataset, query a warehouse, compare cache rows."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+from PIL import Image
+
+from tests.fixtures.robomimic import write_robomimic_hdf5
+from zsbr import db
+from zsbr.ingest import IngestConfig, ingest_source
+
+LENGTHS = [7, 12, 9]  # steps per demo
+
+
+def ingest(warehouse, tmp_path, dataset="demo", cameras=("agentview",), lengths=LENGTHS, image_size=48):
+    path = write_robomimic_hdf5(tmp_path / f"{dataset}.hdf5", lengths=lengths, cameras=cameras, image_size=image_size)
+    ingest_source(warehouse, IngestConfig("robomimic", str(path), dataset), progress=False)
+    return warehouse
+
+
+def rows(warehouse, sql, params=None) -> list[tuple]:
+    con = db.connect(warehouse)
+    try:
+        return con.execute(sql, params or []).fetchall()
+    finally:
+        con.close()
+
+
+def frame_image(warehouse, episode_id, step_index, camera="agentview") -> Image.Image:
+    ((data,),) = rows(
+        warehouse,
+        "SELECT image FROM frames WHERE episode_id = ? AND step_index = ? AND camera = ?",
+        [episode_id, step_index, camera],
+    )
+    return Image.open(io.BytesIO(data)).convert("RGB")
+
+
+def assert_rows_close(got: list[tuple], expected: list[tuple], atol: float = 1e-5) -> None:
+    """Equal rows, float vectors up to rounding (models batch differently from run to run)."""
+    assert len(got) == len(expected)
+    for a, b in zip(got, expected):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            if isinstance(x, list) and x and isinstance(x[0], float) or isinstance(x, float):
+                np.testing.assert_allclose(x, y, rtol=0, atol=atol)
+            else:
+                assert x == y, (a[:7], b[:7])

@@ -1,0 +1,147 @@
+"""The embed job over real ingested frames with real (tiny) models."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tests.embed.helpers import LENGTHS, assert_rows_close, frame_image, ingest, rows
+from zsbr import catalog
+from zsbr.embed import run_embed
+from zsbr.errors import ZsbrError
+from zsbr.models import load_clip, load_detector
+
+NUM_FRAMES = len(LENGTHS)  # default rule: the last frame of each episode
+
+
+def test_first_run_fills_the_cache_and_a_second_run_does_no_forward_pass(ingested, tiny_config, counter):
+    config = tiny_config()
+    summary = run_embed(ingested, config, builder=counter, progress=False)
+    assert (summary.count_selected, summary.count_planned) == (NUM_FRAMES, NUM_FRAMES)
+    assert summary.counts == {"boxes": NUM_FRAMES * 32, "crops": NUM_FRAMES * 8, "frame_embeds": NUM_FRAMES}
+    assert counter.calls["detector"] > 0 and counter.calls["clip"] > 0
+    assert summary.is_tiny_random and "meaningless" in str(summary)
+    assert rows(ingested, "SELECT episode_id, step_index FROM frame_embeds ORDER BY ALL") == [
+        (f"demo_{i}", n - 1) for i, n in enumerate(LENGTHS)
+    ]
+
+    before = dict(counter.calls)
+    again = run_embed(ingested, config, builder=counter, progress=False)
+    assert again.count_planned == 0 and again.counts == {"boxes": 0, "crops": 0, "frame_embeds": 0}
+    assert dict(counter.calls) == before and len(counter.builds) == 1  # no model built, no forward
+    assert rows(ingested, "SELECT count(*) FROM boxes")[0][0] == NUM_FRAMES * 32
+    log = (ingested.table_dir("embed") / "demo" / "runs.jsonl").read_text().splitlines()
+    assert [json.loads(line)["summary"]["count_planned"] for line in log] == [NUM_FRAMES, 0]
+    assert json.loads(log[0])["config"]["detector"] == config.detector
+
+
+def test_cached_rows_reproduce_the_models(ingested, tiny_config, tiny_models):
+    run_embed(ingested, tiny_config(), progress=False)
+    detector, clip = load_detector(tiny_models["owlvit"]), load_clip(tiny_models["clip"])
+    image = frame_image(ingested, "demo_1", LENGTHS[1] - 1)
+    prompt = ["a wooden square nut on a rod"]
+    query = detector.embed_queries(prompt)[0]
+    cached = rows(
+        ingested,
+        """SELECT patch_index, (list_inner_product(class_embed, ?::FLOAT[]) + logit_shift) * logit_scale
+           FROM boxes WHERE episode_id = 'demo_1' ORDER BY rank""",
+        [query.tolist()],
+    )
+    text = detector.text_inputs(prompt)
+    expected = detector.model(**text, pixel_values=detector.pixel_values([image])).logits[0, :, 0].detach().numpy()
+    patches, logits = zip(*cached)
+    np.testing.assert_allclose(logits, expected[list(patches)], atol=1e-5 * np.abs(expected).max())
+
+    for rank, crop_xyxy, embed in rows(
+        ingested, "SELECT rank, crop_xyxy, image_embed FROM crops WHERE episode_id = 'demo_1' ORDER BY rank"
+    ):
+        direct = clip.embed_images([image.crop(tuple(crop_xyxy))])[0]
+        np.testing.assert_allclose(embed, direct, atol=1e-5)
+    (whole,), = rows(ingested, "SELECT image_embed FROM frame_embeds WHERE episode_id = 'demo_1'")
+    np.testing.assert_allclose(whole, clip.embed_images([image])[0], atol=1e-5)
+
+
+def test_owlvit_ranks_by_the_best_catalog_logit(ingested, tiny_config, tiny_models):
+    run_embed(ingested, tiny_config(top_k=36), progress=False)
+    detector = load_detector(tiny_models["owlvit"])
+    queries = detector.embed_queries(catalog.detection_prompts_for_ranking())
+    best = rows(
+        ingested,
+        """SELECT list(list_max([(list_inner_product(class_embed, q::FLOAT[]) + logit_shift) * logit_scale
+                                 FOR q IN ?::FLOAT[][]]) ORDER BY rank)
+           FROM boxes GROUP BY episode_id""",
+        [queries.tolist()],
+    )
+    for (scores,) in best:
+        assert scores == sorted(scores, reverse=True)
+
+
+def test_owlv2_ranks_by_objectness_and_all_patches_keeps_every_patch(ingested, tiny_config, tiny_models):
+    summary = run_embed(ingested, tiny_config(detector=tiny_models["owlv2"], all_patches=True), progress=False)
+    assert summary.counts["boxes"] == NUM_FRAMES * 36  # 96 px / 16 px patches
+    for (objectness, patches) in rows(
+        ingested, "SELECT list(objectness ORDER BY rank), list(patch_index ORDER BY rank) FROM boxes GROUP BY episode_id"
+    ):
+        assert objectness == sorted(objectness, reverse=True)
+        assert sorted(patches) == list(range(36))
+
+
+def test_more_crops_or_another_clip_reuse_the_cached_boxes(ingested, tiny_config, counter, tmp_path, warehouse_factory):
+    run_embed(ingested, tiny_config(k_crop=2), builder=counter, progress=False)
+    more = run_embed(ingested, tiny_config(k_crop=5), builder=counter, progress=False)
+    assert counter.builds == [True, False]  # the second run never built the detector
+    assert more.counts == {"boxes": 0, "crops": NUM_FRAMES * 3, "frame_embeds": 0}
+    bf16 = run_embed(ingested, tiny_config(k_crop=5, dtype="bf16"), progress=False)
+    assert bf16.counts["boxes"] == NUM_FRAMES * 32  # bf16 is another model key: its own rows
+
+    fresh = ingest(warehouse_factory("fresh"), tmp_path / "fresh")
+    run_embed(fresh, tiny_config(k_crop=5), progress=False)
+    query = "SELECT * FROM crops WHERE clip_key LIKE '%fp32' ORDER BY ALL"
+    assert_rows_close(rows(ingested, query), rows(fresh, query))
+
+
+@pytest.mark.parametrize(
+    "rule, expected",
+    [
+        ("last", {(i, n - 1) for i, n in enumerate(LENGTHS)}),
+        ("all", {(i, s) for i, n in enumerate(LENGTHS) for s in range(n)}),
+        ("stride:5", {(i, s) for i, n in enumerate(LENGTHS) for s in {*range(0, n, 5), n - 1}}),
+        ("steps:0,-2", {(i, s) for i, n in enumerate(LENGTHS) for s in (0, n - 2)}),
+    ],
+)
+def test_frame_rules(ingested, tiny_config, rule, expected):
+    run_embed(ingested, tiny_config(frames=rule, top_k=1, k_crop=1), progress=False)
+    got = rows(ingested, "SELECT episode_id, step_index FROM frame_embeds")
+    assert {(int(e.split("_")[1]), s) for e, s in got} == expected
+
+
+def test_camera_must_be_chosen_where_there_are_several(warehouse, tmp_path, tiny_config):
+    ingest(warehouse, tmp_path, cameras=("agentview", "robot0_eye_in_hand"))
+    with pytest.raises(ZsbrError, match="--camera"):
+        run_embed(warehouse, tiny_config(), progress=False)
+    with pytest.raises(ZsbrError, match="no camera 'side'"):
+        run_embed(warehouse, tiny_config(camera="side"), progress=False)
+    summary = run_embed(warehouse, tiny_config(camera="robot0_eye_in_hand"), progress=False)
+    assert summary.counts["frame_embeds"] == NUM_FRAMES
+
+
+def test_dataset_without_frames_is_named(warehouse, tiny_config):
+    with pytest.raises(ZsbrError, match="'demo' has no frames"):
+        run_embed(warehouse, tiny_config(), progress=False)
+
+
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (dict(frames="stride:0"), "frame rule"),
+        (dict(frames="every"), "frame rule"),
+        (dict(k_crop=40), "k_crop"),
+        (dict(batch_size=0), "batch_size"),
+        (dict(dataset="no such"), "dataset name"),
+    ],
+)
+def test_bad_config_is_refused(tiny_config, overrides, match):
+    with pytest.raises(ZsbrError, match=match):
+        tiny_config(**overrides)

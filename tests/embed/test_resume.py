@@ -1,0 +1,62 @@
+"""kill -9 in the middle of an embed run, then rerun: no duplicate rows and none lost."""
+
+from __future__ import annotations
+
+import os
+import re
+import select
+import signal
+import subprocess
+import sys
+import time
+
+from tests.embed.helpers import LENGTHS, assert_rows_close, ingest, rows
+from zsbr.embed import run_embed
+
+CACHE = {t: f"SELECT * FROM {t} ORDER BY ALL" for t in ("boxes", "crops", "frame_embeds")}
+
+
+def embed_command(warehouse, tiny_models) -> list[str]:
+    return [
+        sys.executable, "-m", "zsbr.cli", "embed", "--warehouse", str(warehouse.root), "--dataset", "demo",
+        "--frames", "stride:2", "--batch-size", "1", "--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"],
+    ]
+
+
+def wait_for_progress(process, minimum: int, timeout: float = 240) -> int:
+    """Read the progress bar until at least `minimum` frames are committed; return that count."""
+    seen, deadline = b"", time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([process.stderr], [], [], 1.0)
+        if ready:
+            chunk = os.read(process.stderr.fileno(), 65536)
+            assert chunk, f"embed exited early: {seen.decode(errors='replace')[-2000:]}"
+            seen += chunk
+            done = [int(n) for n in re.findall(rb"\| *(\d+)/\d+ \[", seen)]
+            if done and done[-1] >= minimum:
+                return done[-1]
+    raise AssertionError(f"no progress within {timeout} s: {seen.decode(errors='replace')[-2000:]}")
+
+
+def test_kill_9_then_rerun_loses_and_duplicates_nothing(ingested, tiny_models, tmp_path, warehouse_factory, tiny_config):
+    total = sum(len({*range(0, n, 2), n - 1}) for n in LENGTHS)
+    process = subprocess.Popen(embed_command(ingested, tiny_models), stderr=subprocess.PIPE, stdout=subprocess.DEVNULL)
+    try:
+        done = wait_for_progress(process, minimum=3)
+        os.kill(process.pid, signal.SIGKILL)
+    finally:
+        process.wait(timeout=60)
+    assert process.returncode == -signal.SIGKILL
+    assert done < total, "the run finished before it could be killed"
+    partial = rows(ingested, "SELECT count(*) FROM frame_embeds")[0][0]
+    assert done <= partial < total  # committed batches survived the kill; the rest is missing
+
+    rerun = subprocess.run(embed_command(ingested, tiny_models), capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    assert f"{partial} already cached, {total - partial} computed" in rerun.stdout
+
+    clean = ingest(warehouse_factory("clean"), tmp_path / "clean")
+    run_embed(clean, tiny_config(frames="stride:2", batch_size=1), progress=False)
+    for table, query in CACHE.items():
+        assert_rows_close(rows(ingested, query), rows(clean, query))
+    assert rows(ingested, "SELECT count(*) FROM boxes")[0][0] == total * 32

@@ -1,0 +1,56 @@
+"""A small real robosuite dataset: Lift rolled out with random actions, written in robomimic's
+HDF5 layout with the env_args robosuite 1.5.2 needs to rebuild the env."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
+
+
+def lift_env_args() -> dict:
+    from zsbr.sim.envs import SimTask, env_args
+
+    return env_args(SimTask("lift", "Lift", policy="random"))
+
+
+def write_lift_hdf5(path: Path, episodes: int = 3, steps: int = 12, seed: int = 0) -> Path:
+    from zsbr.evaluate.env import make_env, observation
+    from zsbr.sim.episode import reseed
+
+    env_args = lift_env_args()
+    env = make_env(env_args)
+    rng = np.random.default_rng(seed)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_args"] = json.dumps(env_args)
+        data.attrs["total"] = episodes * steps
+        for i in range(episodes):
+            reseed(env, seed * 1000 + i)
+            raw = env.reset()
+            demo = data.create_group(f"demo_{i}")
+            demo.attrs["num_samples"] = steps
+            demo.attrs["model_file"] = env.sim.model.get_xml()
+            states, actions, obs = [], [], {k: [] for k in OBS_KEYS}
+            for _ in range(steps):
+                states.append(env.sim.get_state().flatten())
+                for k, v in observation(raw, OBS_KEYS).items():
+                    obs[k].append(v)
+                action = rng.uniform(-1, 1, env.action_dim)
+                actions.append(action)
+                raw, _, _, _ = env.step(action)
+            demo.create_dataset("states", data=np.array(states))
+            demo.create_dataset("actions", data=np.array(actions))
+            rewards = np.zeros(steps)
+            demo.create_dataset("rewards", data=rewards)
+            dones = np.zeros(steps, dtype=np.int64)
+            dones[-1] = 1
+            demo.create_dataset("dones", data=dones)
+            for k, v in obs.items():
+                demo.create_dataset(f"obs/{k}", data=np.array(v))
+    env.close()
+    return path

@@ -1,0 +1,97 @@
+"""The task catalog and user tasks: validation, `zsbr task add/list/show/remove`."""
+
+from __future__ import annotations
+
+import pytest
+
+from zsbr import catalog, db
+from zsbr.cli import main
+from zsbr.errors import ZsbrError
+from zsbr.retrieve.tasks import Task, add_task, catalog_tasks, get_task, list_tasks, remove_task
+
+
+def task(**overrides) -> Task:
+    spec = dict(name="peg_right", detect_prompts=("wooden peg",), success_prompts=("nut on rod",),
+                failure_prompts=("wooden rod",), detector="d", clip="c", threshold=0.1)
+    return Task(**{**spec, **overrides})
+
+
+def test_catalog_ships_the_papers_three_tasks():
+    tasks = catalog_tasks()
+    assert set(tasks) == {"can_pick", "nut_assembly", "office"}
+    nut = tasks["nut_assembly"]
+    assert (nut.detect_prompts, nut.success_prompts, nut.failure_prompts) == (
+        ("wooden peg",), ("wooden square nut on wooden rod",), ("wooden rod",))
+    assert nut.threshold == 0.1 and nut.frame_rule == "last" and nut.origin == "catalog"
+    assert tasks["can_pick"].failure_prompts == ("dark drawer",)
+    assert "white tray" in catalog.detection_prompts_for_ranking()
+    assert "an object" in catalog.detection_prompts_for_ranking()
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (dict(name="bad name"), "not a safe identifier"),
+        (dict(detect_prompts=()), "detect_prompts must be one or more"),
+        (dict(success_prompts=("",)), "success_prompts must be one or more"),
+        (dict(threshold=1.5), "not a score in [0, 1]"),
+        (dict(frame_rule="mean_last:0"), "frame rule"),
+        (dict(frame_rule="first"), "frame rule"),
+        (dict(crop="half"), "crop"),
+        (dict(no_detection_rule="guess"), "no_detection_rule"),
+    ],
+)
+def test_invalid_tasks_are_refused(overrides, message):
+    with pytest.raises(ZsbrError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        task(**overrides)
+
+
+def test_prompt_lists_are_deduplicated_and_frame_rules_parse():
+    t = task(detect_prompts=("peg", "peg", " rod "), frame_rule="mean_last:5")
+    assert t.detect_prompts == ("peg", "rod") and t.frame_rule == "mean_last:5"
+
+
+def test_catalog_tasks_are_usable_without_add(warehouse):
+    con = db.connect(warehouse)
+    assert get_task(con, "office").success_prompts == ("a blue object in the white tray",)
+    assert [t.name for t in list_tasks(con) if t.origin == "catalog"] == ["can_pick", "nut_assembly", "office"]
+
+
+def test_add_replace_and_remove_user_tasks(warehouse):
+    con = db.connect(warehouse)
+    add_task(con, task())
+    with pytest.raises(ZsbrError, match="--replace"):
+        add_task(con, task(threshold=0.2))
+    add_task(con, task(threshold=0.2, success_prompts=("a", "b")), replace=True)
+    stored = get_task(con, "peg_right")
+    assert stored.threshold == pytest.approx(0.2) and stored.success_prompts == ("a", "b")
+    with pytest.raises(ZsbrError, match="catalog task"):
+        add_task(con, task(name="office"))
+    with pytest.raises(ZsbrError, match="catalog task"):
+        remove_task(con, "office")
+    con.execute(
+        "INSERT INTO retrievals VALUES ('peg_right', 'demo', 'demo_0', 0.1, true, true, 'd', 'c', now())"
+    )
+    assert remove_task(con, "peg_right") == 1
+    assert con.execute("SELECT count(*) FROM retrievals").fetchall()[0][0] == 0
+    with pytest.raises(ZsbrError, match="no task 'peg_right'"):
+        get_task(con, "peg_right")
+
+
+def test_task_cli(warehouse, capsys):
+    root = ["--warehouse", str(warehouse.root)]
+    assert main(["task", "add", "peg_right", "--detect", "wooden peg", "--detect", "peg",
+                 "--success", "wooden square nut on wooden rod", "--failure", "wooden rod",
+                 "--detector", "google/owlv2-base-patch16", "--frame-rule", "max", *root]) == 0
+    assert "added task peg_right" in capsys.readouterr().out
+    assert main(["task", "show", "peg_right", *root]) == 0
+    shown = capsys.readouterr().out
+    assert "wooden peg | peg" in shown and "threshold 0" in shown and "frame max" in shown
+    assert "openai/clip-vit-base-patch32" in shown  # the catalog's default CLIP
+    assert main(["task", "list", *root]) == 0
+    listed = capsys.readouterr().out
+    assert "peg_right" in listed and "nut_assembly" in listed
+    assert main(["task", "add", "peg_right", "--detect", "x", "--success", "y", "--failure", "z", *root]) == 2
+    assert "--replace" in capsys.readouterr().err
+    assert main(["task", "remove", "peg_right", *root]) == 0
+    assert main(["task", "show", "peg_right", *root]) == 2

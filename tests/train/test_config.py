@@ -1,0 +1,63 @@
+import json
+
+import pytest
+
+from zsbr.errors import ZsbrError
+from zsbr.train.config import DEFAULT_CONFIG_PATH, TrainConfig, build_config
+
+
+def test_shipped_config_is_robomimic_bc_rnn_gmm():
+    config = build_config("d", "all")
+    assert config.data.seq_length == 10
+    assert (config.policy.rnn_type, config.policy.rnn_layers, config.policy.rnn_hidden) == ("LSTM", 2, 400)
+    assert (config.policy.gmm_modes, config.policy.min_std, config.policy.std_activation) == (5, 1e-4, "softplus")
+    assert config.policy.low_noise_eval and config.policy.mlp_dims == ()
+    assert (config.optim.lr, config.optim.batch_size) == (1e-4, 100)
+    assert config.eval.horizon == 400 and config.rnn_reset_every == 10
+    # the file states exactly the dataclass defaults
+    assert build_config("d", "all") == TrainConfig(dataset="d", selection="all")
+
+
+def test_command_line_bounds_replace_the_file():
+    config = build_config("d", "all", steps=7)
+    assert (config.run.steps, config.run.epochs) == (7, 0)
+    config = build_config("d", "all", epochs=3)
+    assert (config.run.steps, config.run.epochs) == (0, 3)
+
+
+def test_saved_config_round_trips(tmp_path):
+    config = build_config("d", "retrieved", task="nut_assembly", steps=5)
+    config.save(tmp_path / "config.json")
+    assert TrainConfig.load(tmp_path / "config.json") == config
+
+
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        ({"policy": {"rnn_hiden": 3}}, "rnn_hiden"),
+        ({"optimizer": {}}, "optimizer"),
+        ({"policy": {"gmm_modes": 0}}, "gmm_modes"),
+        ({"run": {"steps": 0, "epochs": 0}}, "bound the run"),
+        ({"dataset": "x"}, "command line"),
+    ],
+)
+def test_bad_config_files_are_errors(tmp_path, spec, message):
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps(spec))
+    with pytest.raises(ZsbrError, match=message):
+        build_config("d", "all", config_path=path)
+
+
+def test_task_goes_with_retrieved_only():
+    with pytest.raises(ZsbrError, match="needs --task"):
+        build_config("d", "retrieved")
+    with pytest.raises(ZsbrError, match="retrieved only"):
+        build_config("d", "all", task="nut_assembly")
+    assert DEFAULT_CONFIG_PATH.is_file()
+
+
+def test_short_budget_config_changes_only_what_it_says():
+    short = build_config("d", "all", config_path=DEFAULT_CONFIG_PATH.with_name("bc_rnn_gmm_short.toml"))
+    default = build_config("d", "all")
+    assert short.policy == default.policy and short.eval == default.eval
+    assert short.data.normalize_obs and short.optim.lr == 1e-3 and short.run.steps == 1000

@@ -1,0 +1,73 @@
+import datetime as dt
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from tests.train.conftest import DATASET, LENGTHS
+from zsbr import db
+from zsbr.errors import ZsbrError
+from zsbr.train.selection import select
+from zsbr.train.steps import StepsReader
+
+ALL = sorted(f"demo_{i}" for i in range(len(LENGTHS)))
+SUCCESSES = sorted(f"demo_{i}" for i in range(0, len(LENGTHS), 2))
+
+
+def _write_retrievals(warehouse, task, retrieved: dict[str, bool]):
+    con = db.connect(warehouse)
+    now = dt.datetime.now(dt.timezone.utc)
+    con.executemany(
+        "INSERT INTO retrievals (task, dataset, episode_id, margin, detected, retrieved, detector_key, clip_key, "
+        "computed_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        [(task, DATASET, e, 0.1 if r else -0.1, True, r, "det", "clip", now) for e, r in retrieved.items()],
+    )
+    con.close()
+
+
+def test_all_and_success_only_follow_success_label(ingested):
+    everything = select(ingested, DATASET, "all")
+    assert everything.episode_ids == ALL
+    assert everything.num_steps == {f"demo_{i}": n for i, n in enumerate(LENGTHS)}
+    successes = select(ingested, DATASET, "success_only")
+    assert successes.episode_ids == SUCCESSES
+    assert successes.labelled_successes == len(SUCCESSES) and successes.retrieval is None
+    assert len(successes.env_metas) == 1
+
+
+def test_retrieved_reads_the_retrievals_table_and_scores_it(ingested):
+    chosen = {"demo_0": True, "demo_1": True, "demo_2": False, "demo_3": False, "demo_4": True, "demo_5": False}
+    _write_retrievals(ingested, "nut_assembly", chosen)
+    _write_retrievals(ingested, "other_task", {e: True for e in ALL})
+    selection = select(ingested, DATASET, "retrieved", "nut_assembly")
+    assert selection.episode_ids == ["demo_0", "demo_1", "demo_4"]
+    # labels: even demos succeed -> demo_1 is a false positive, demo_2 a false negative
+    assert selection.retrieval["accuracy"] == pytest.approx(4 / 6)
+    assert selection.retrieval["precision"] == pytest.approx(2 / 3)
+    assert selection.retrieval["recall"] == pytest.approx(2 / 3)
+
+
+def test_selection_errors_name_the_problem(ingested, warehouse):
+    with pytest.raises(ZsbrError, match="not in warehouse"):
+        select(ingested, "nope", "all")
+    with pytest.raises(ZsbrError, match="run the retrieval"):
+        select(ingested, DATASET, "retrieved", "nut_assembly")
+    _write_retrievals(ingested, "nut_assembly", {"demo_0": False})
+    with pytest.raises(ZsbrError, match="chose no episodes"):
+        select(ingested, DATASET, "retrieved", "nut_assembly")
+
+
+def test_steps_reader_returns_exactly_the_chosen_episodes(ingested):
+    reader = StepsReader(ingested, DATASET, ("robot0_gripper_qpos", "object"))
+    selection = select(ingested, DATASET, "success_only")
+    episodes = reader.read(selection.episode_ids, selection.num_steps)
+    assert [e.episode_id for e in episodes] == SUCCESSES
+    (steps_file,) = list((ingested.root / "sources" / DATASET).glob("*/steps.parquet"))
+    table = pq.read_table(steps_file).to_pylist()
+    for episode in episodes:
+        rows = sorted((r for r in table if r["episode_id"] == episode.episode_id), key=lambda r: r["step_index"])
+        assert episode.num_steps == len(rows)
+        assert np.array_equal(episode.actions, np.array([r["action"] for r in rows], np.float32))
+        assert np.array_equal(episode.obs["object"], np.array([r["obs_object"] for r in rows], np.float32))
+    with pytest.raises(ZsbrError, match="no observation"):
+        StepsReader(ingested, DATASET, ("robot0_joint_pos",))

@@ -1,0 +1,14 @@
+"""The embedding cache: detector candidates, crop and whole-frame CLIP embeddings, once per frame.
+
+    run_embed(warehouse, EmbedConfig(dataset=...))      cache what the config asks for
+    fill_missing_crops(con, requests)                   crops a task's retrieval reports missing
+
+Structure (clip-retrieval's): reader.py plans what is missing and streams those frames,
+mapper.py runs the models on a batch, writer.py commits each batch in one transaction.
+"""
+
+from zsbr.embed.config import EmbedConfig
+from zsbr.embed.fill import FillSummary, fill_missing_crops
+from zsbr.embed.job import EmbedSummary, run_embed
+
+__all__ = ["EmbedConfig", "EmbedSummary", "FillSummary", "fill_missing_crops", "run_embed"]

@@ -1,0 +1,77 @@
+"""`zsbr embed`: cache detector candidates and CLIP embeddings for a dataset's frames."""
+
+from __future__ import annotations
+
+from zsbr.embed.config import DEFAULT_CLIP, DEFAULT_DETECTOR, EmbedConfig
+from zsbr.errors import ZsbrError
+from zsbr.warehouse import Warehouse, check_identifier
+
+
+def register(subparsers, common) -> None:
+    parser = subparsers.add_parser("embed", parents=[common], help="cache detector boxes and CLIP embeddings (once per frame)")
+    parser.add_argument("--dataset", help="dataset to embed (required unless --fill-missing-crops)")
+    parser.add_argument("--frames", default="last", help="last | stride:N | all | steps:I,J,... (default: last)")
+    parser.add_argument("--camera", default=None, help="camera to embed (default: the dataset's only camera)")
+    parser.add_argument("--detector", default=DEFAULT_DETECTOR, help="OWL-ViT / OWLv2 hub name or directory")
+    parser.add_argument("--clip", default=DEFAULT_CLIP, help="CLIP hub name or directory")
+    parser.add_argument("--dtype", choices=("fp32", "bf16"), default="fp32")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    parser.add_argument("--top-k", type=int, default=32, help="candidate boxes cached per frame (default 32)")
+    parser.add_argument("--k-crop", type=int, default=8, help="best boxes whose crops are embedded (default 8)")
+    parser.add_argument("--all-patches", action="store_true", help="cache every patch as a candidate box")
+    parser.add_argument("--batch-size", type=int, default=8, help="frames per batch and per commit (default 8)")
+    parser.add_argument(
+        "--fill-missing-crops",
+        action="store_true",
+        help="compute only the crops task --task reports missing (view task_missing_crops)",
+    )
+    parser.add_argument("--task", help="with --fill-missing-crops: the task whose missing crops to fill")
+    parser.set_defaults(func=run)
+
+
+def run(args) -> int:
+    warehouse = Warehouse(args.warehouse)
+    if args.fill_missing_crops:
+        return _fill(warehouse, args)
+    if args.task:
+        raise ZsbrError("--task only goes with --fill-missing-crops")
+    if not args.dataset:
+        raise ZsbrError("--dataset is required (which dataset's frames to embed)")
+    from zsbr.embed.job import run_embed
+
+    config = EmbedConfig(
+        dataset=args.dataset,
+        detector=args.detector,
+        clip=args.clip,
+        frames=args.frames,
+        camera=args.camera,
+        dtype=args.dtype,
+        device=args.device,
+        top_k=args.top_k,
+        k_crop=args.k_crop,
+        all_patches=args.all_patches,
+        batch_size=args.batch_size,
+    )
+    print(run_embed(warehouse, config))
+    return 0
+
+
+def _fill(warehouse: Warehouse, args) -> int:
+    from zsbr import db
+    from zsbr.embed.fill import fill_missing_crops
+
+    if not args.task:
+        raise ZsbrError("--fill-missing-crops needs --task NAME")
+    check_identifier(args.task, "task name")
+    con = db.connect(warehouse)
+    try:
+        query = "SELECT * FROM task_missing_crops WHERE task = $task"
+        params = {"task": args.task}
+        if args.dataset:
+            query += " AND dataset = $dataset"
+            params["dataset"] = args.dataset
+        requests = con.sql(query, params=params).to_arrow_table()
+        print(fill_missing_crops(con, requests, device=args.device, batch_size=args.batch_size))
+    finally:
+        con.close()
+    return 0

@@ -1,0 +1,76 @@
+"""Fill exactly the crop embeddings a retrieval reports missing (the task_missing_crops view).
+
+A new detection prompt can pick a cached candidate box whose crop was not embedded (rank >=
+K_crop). Those crops are computed from the cached boxes: no detector pass, just CLIP on crops.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import pyarrow as pa
+
+from zsbr.embed.mapper import EmbedMapper
+from zsbr.embed.reader import FRAME_KEY, plan_crops
+from zsbr.embed.runner import drive
+from zsbr.errors import ZsbrError
+from zsbr.models import load_clip
+
+REQUEST_COLUMNS = (*FRAME_KEY, "detector_key", "rank", "clip_key")
+
+
+@dataclass
+class FillSummary:
+    count_requested: int  # distinct crops asked for
+    count_written: int  # crops computed now (the rest were cached already)
+    seconds: float
+
+    def __str__(self) -> str:
+        cached = self.count_requested - self.count_written
+        return (
+            f"fill missing crops: {self.count_requested} requested, {cached} already cached, "
+            f"{self.count_written} computed in {self.seconds:.1f} s"
+        )
+
+
+def clip_from_models_table(con, clip_key: str, device: str = "cpu"):
+    """Load the CLIP model a clip_key was made with, from its `models` row."""
+    rows = con.execute("SELECT name_or_path, dtype FROM models WHERE model_key = ?", [clip_key]).fetchall()
+    row = rows[0] if rows else None
+    if row is None:
+        raise ZsbrError(f"clip_key {clip_key!r} is not in the models table: embed with that CLIP model first")
+    clip = load_clip(row[0], row[1], device)
+    if clip.model_key != clip_key:
+        raise ZsbrError(f"{row[0]} now loads as {clip.model_key}, not {clip_key}: its weights changed since it was cached")
+    return clip
+
+
+def fill_missing_crops(con, requests: pa.Table, clips=None, device="cpu", batch_size=8, progress=True) -> FillSummary:
+    """Compute the crops named by `requests` (rows with REQUEST_COLUMNS) that are not cached.
+
+    `clips` maps clip_key -> loaded Clip; keys not in it are loaded from the models table.
+    """
+    started = time.perf_counter()
+    missing = [c for c in REQUEST_COLUMNS if c not in requests.column_names]
+    if missing:
+        raise ZsbrError(f"missing-crop requests lack column(s) {missing}")
+    clips = dict(clips or {})
+    cursor = con.cursor()
+    cursor.register("requests", requests.select(list(REQUEST_COLUMNS)))
+    pairs = cursor.sql("SELECT DISTINCT detector_key, clip_key FROM requests ORDER BY ALL").fetchall()
+    count_requested = cursor.sql("SELECT count(*) FROM (SELECT DISTINCT * FROM requests)").fetchall()[0][0]
+    written = 0
+    for detector_key, clip_key in pairs:
+        subset = cursor.sql(
+            "SELECT * FROM requests WHERE detector_key = $d AND clip_key = $c", params=dict(d=detector_key, c=clip_key)
+        ).to_arrow_table()
+        plan = plan_crops(con, subset, detector_key, clip_key)
+        if not plan.num_rows:
+            continue
+        if clip_key not in clips:
+            clips[clip_key] = clip_from_models_table(con, clip_key, device)
+        mapper = EmbedMapper(clips[clip_key], detector_key=detector_key, k_crop=0)
+        written += drive(con, plan, mapper, batch_size, "fill crops", progress)["crops"]
+    cursor.close()
+    return FillSummary(count_requested, written, time.perf_counter() - started)

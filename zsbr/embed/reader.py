@@ -1,0 +1,138 @@
+"""Reader: plan which cache rows are missing, then stream just those frames, decoded, in batches.
+
+A plan is one row per frame with work left: whether its detector boxes are missing, whether its
+whole-frame CLIP embedding is missing, and which of its cached boxes still lack a crop embedding.
+Everything already cached is left out, which is what makes a second run do nothing.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import pyarrow as pa
+
+from zsbr.embed.frames import FrameRule, selected_frames_sql
+
+FRAME_KEY = ("dataset", "episode_id", "step_index", "camera")
+_ON_FRAME = " AND ".join(f"{{a}}.{k} = {{b}}.{k}" for k in FRAME_KEY)
+
+
+def _on(a: str, b: str) -> str:
+    return _ON_FRAME.format(a=a, b=b)
+
+
+@dataclass
+class WorkFrame:
+    """One frame to work on, with its image decoded."""
+
+    key: tuple  # (dataset, episode_id, step_index, camera)
+    image: "object"  # PIL.Image in RGB
+    needs_boxes: bool
+    needs_frame_embed: bool
+    crop_ranks: list[int]  # cached boxes whose crop embedding is missing ...
+    crop_boxes: list[list[float]]  # ... and their box_xyxy
+
+
+def plan_embed(con, rule: FrameRule, dataset: str, camera: str, detector_key: str, clip_key: str, k_crop: int) -> pa.Table:
+    """The frames the rule selects that miss boxes, a frame embedding, or crops of cached boxes."""
+    sql = f"""
+        WITH selected AS ({selected_frames_sql(rule)}),
+        box_frames AS (
+            SELECT DISTINCT dataset, episode_id, step_index, camera FROM boxes
+            WHERE detector_key = $detector_key AND dataset = $dataset AND camera = $camera
+        ),
+        embedded_frames AS (
+            SELECT dataset, episode_id, step_index, camera FROM frame_embeds
+            WHERE clip_key = $clip_key AND dataset = $dataset AND camera = $camera
+        ),
+        cached_crops AS (
+            SELECT * FROM crops
+            WHERE detector_key = $detector_key AND clip_key = $clip_key AND dataset = $dataset AND camera = $camera
+        ),
+        uncropped_boxes AS (
+            SELECT b.dataset, b.episode_id, b.step_index, b.camera,
+                   list(b.rank ORDER BY b.rank) AS crop_ranks,
+                   list(b.box_xyxy ORDER BY b.rank) AS crop_boxes
+            FROM boxes AS b
+            WHERE b.detector_key = $detector_key AND b.dataset = $dataset AND b.camera = $camera
+              AND b.rank < $k_crop
+              AND NOT EXISTS (SELECT 1 FROM cached_crops AS c WHERE {_on('c', 'b')} AND c.rank = b.rank)
+            GROUP BY b.dataset, b.episode_id, b.step_index, b.camera
+        )
+        SELECT s.dataset, s.episode_id, s.step_index, s.camera,
+               bf.dataset IS NULL AS needs_boxes,
+               ef.dataset IS NULL AS needs_frame_embed,
+               coalesce(u.crop_ranks, []::INTEGER[]) AS crop_ranks,
+               coalesce(u.crop_boxes, []::FLOAT[][]) AS crop_boxes
+        FROM selected AS s
+        LEFT JOIN box_frames AS bf ON {_on('bf', 's')}
+        LEFT JOIN embedded_frames AS ef ON {_on('ef', 's')}
+        LEFT JOIN uncropped_boxes AS u ON {_on('u', 's')}
+        WHERE bf.dataset IS NULL OR ef.dataset IS NULL OR u.dataset IS NOT NULL
+        ORDER BY s.dataset, s.episode_id, s.step_index
+    """
+    params = dict(dataset=dataset, camera=camera, detector_key=detector_key, clip_key=clip_key, k_crop=k_crop)
+    return con.sql(sql, params=params).to_arrow_table()
+
+
+def plan_crops(con, requests: pa.Table, detector_key: str, clip_key: str) -> pa.Table:
+    """For requested (frame key, rank) crops of cached boxes: the ones not cached yet, per frame."""
+    cursor = con.cursor()
+    cursor.register("crop_requests", requests.select([*FRAME_KEY, "rank"]))
+    sql = f"""
+        SELECT b.dataset, b.episode_id, b.step_index, b.camera,
+               false AS needs_boxes, false AS needs_frame_embed,
+               list(b.rank ORDER BY b.rank) AS crop_ranks,
+               list(b.box_xyxy ORDER BY b.rank) AS crop_boxes
+        FROM (SELECT DISTINCT * FROM crop_requests) AS r
+        JOIN boxes AS b ON {_on('b', 'r')} AND b.rank = r.rank AND b.detector_key = $detector_key
+        WHERE NOT EXISTS (
+            SELECT 1 FROM crops AS c
+            WHERE {_on('c', 'b')} AND c.rank = b.rank AND c.detector_key = $detector_key AND c.clip_key = $clip_key
+        )
+        GROUP BY b.dataset, b.episode_id, b.step_index, b.camera
+        ORDER BY b.dataset, b.episode_id, b.step_index
+    """
+    try:
+        return cursor.sql(sql, params=dict(detector_key=detector_key, clip_key=clip_key)).to_arrow_table()
+    finally:
+        cursor.close()
+
+
+def read_batches(con, plan: pa.Table, batch_size: int) -> Iterator[list[WorkFrame]]:
+    """The planned frames with their images, `batch_size` at a time.
+
+    Reads through its own cursor, so the writer can commit on `con` while this streams.
+    """
+    from PIL import Image
+
+    cursor = con.cursor()
+    cursor.register("embed_plan", plan)
+    sql = f"""
+        SELECT p.*, f.image
+        FROM embed_plan AS p
+        JOIN frames AS f ON {_on('f', 'p')}
+    """
+    try:
+        batch: list[WorkFrame] = []
+        for record_batch in cursor.sql(sql).to_arrow_reader(batch_size):
+            for row in record_batch.to_pylist():
+                batch.append(
+                    WorkFrame(
+                        key=tuple(row[k] for k in FRAME_KEY),
+                        image=Image.open(io.BytesIO(row["image"])).convert("RGB"),
+                        needs_boxes=row["needs_boxes"],
+                        needs_frame_embed=row["needs_frame_embed"],
+                        crop_ranks=row["crop_ranks"],
+                        crop_boxes=row["crop_boxes"],
+                    )
+                )
+                if len(batch) == batch_size:
+                    yield batch
+                    batch = []
+        if batch:
+            yield batch
+    finally:
+        cursor.close()

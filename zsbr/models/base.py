@@ -1,0 +1,68 @@
+"""What every loaded model shares: its files, key, dtype, device, and its `models` table row."""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+
+from zsbr.models.loading import ModelFiles, check_dtype_device, resolve, torch_dtype
+
+
+def from_pretrained(model_class, processor_class, files: ModelFiles, dtype: str, device: str):
+    """(model, processor) from a local directory, in eval mode on `device` with `dtype` weights."""
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.disable_progress_bar()
+    model = model_class.from_pretrained(files.directory, dtype=torch_dtype(dtype)).to(device).eval()
+    processor = processor_class.from_pretrained(files.directory)
+    return model, processor
+
+
+class LoadedModel:
+    """A model with its processor and the identity every row it makes carries (model_key)."""
+
+    kind: str  # detector | clip
+    families: tuple[str, ...]  # config model_types this class loads
+
+    def __init__(self, name_or_path: str, dtype: str = "fp32", device: str = "cpu"):
+        check_dtype_device(dtype, device)
+        self.files = resolve(name_or_path)
+        self.family = self.files.model_type(self.families)
+        self.dtype = dtype
+        self.device = device
+        self.model_key = self.files.model_key(self.family, dtype)
+
+    @property
+    def is_tiny_random(self) -> bool:
+        return self.files.is_tiny_random
+
+    @property
+    def embed_dim(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def image_size(self) -> int:
+        raise NotImplementedError
+
+    def pixel_values(self, images):
+        """The processor's input tensor for PIL images, on the model's device and dtype."""
+        batch = self.processor.image_processor(images=images, return_tensors="pt")
+        return batch["pixel_values"].to(self.device, torch_dtype(self.dtype))
+
+    def models_row(self) -> dict:
+        """This model's row of the `models` table (schemas/models.json)."""
+        return {
+            "model_key": self.model_key,
+            "kind": self.kind,
+            "family": self.family,
+            "name_or_path": self.files.name_or_path,
+            "weights_sha256": self.files.weights_sha256,
+            "dtype": self.dtype,
+            "embed_dim": self.embed_dim,
+            "image_size": self.image_size,
+            "is_tiny_random": self.is_tiny_random,
+            "created_at": datetime.now(timezone.utc),
+        }
+
+    def __repr__(self) -> str:
+        tiny = ", tiny random" if self.is_tiny_random else ""
+        return f"{type(self).__name__}({self.model_key!r}, device={self.device!r}{tiny})"

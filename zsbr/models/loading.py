@@ -1,0 +1,114 @@
+"""Resolve a model name to local files, hash its weights, and build its stable model_key.
+
+A name is a local directory or a hub name. Hub names go through the Hugging Face cache; where
+the hub cannot be reached and the cache lacks the model, the user is told how to pass a
+directory instead. The model_key (family:name:weights-hash:dtype) is the same wherever the
+files are loaded from, and differs whenever the weights or the dtype differ.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from zsbr.errors import ZsbrError
+from zsbr.models.tiny import TINY_MARKER
+
+DTYPES = ("fp32", "bf16")
+DEVICES = ("cpu", "cuda")
+_WEIGHT_PATTERNS = ("*.safetensors", "pytorch_model*.bin")
+_HUB_PATTERNS = ["*.json", "*.txt", *_WEIGHT_PATTERNS]
+
+
+@dataclass(frozen=True)
+class ModelFiles:
+    """A model's local directory and what identifies it."""
+
+    name_or_path: str
+    directory: Path
+    weights_sha256: str
+    is_tiny_random: bool
+
+    def model_type(self, expected: tuple[str, ...]) -> str:
+        """The config's model_type (the family), checked against what the caller can load."""
+        try:
+            model_type = json.loads((self.directory / "config.json").read_text()).get("model_type")
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ZsbrError(f"model {self.name_or_path!r}: unreadable config.json: {exc}") from exc
+        if model_type not in expected:
+            raise ZsbrError(f"model {self.name_or_path!r} is a {model_type!r} model; expected one of {expected}")
+        return model_type
+
+    def model_key(self, family: str, dtype: str) -> str:
+        name = Path(self.name_or_path.rstrip("/")).name
+        return f"{family}:{name}:{self.weights_sha256[:12]}:{dtype}"
+
+
+def check_dtype_device(dtype: str, device: str) -> None:
+    if dtype not in DTYPES:
+        raise ZsbrError(f"dtype {dtype!r}: expected one of {DTYPES}")
+    if device not in DEVICES:
+        raise ZsbrError(f"device {device!r}: expected one of {DEVICES}")
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ZsbrError("device 'cuda': torch sees no CUDA device here (use --device cpu)")
+
+
+def torch_dtype(dtype: str):
+    import torch
+
+    return {"fp32": torch.float32, "bf16": torch.bfloat16}[dtype]
+
+
+def resolve(name_or_path: str) -> ModelFiles:
+    """Find the model's files: a local directory as is, a hub name through the HF cache."""
+    path = Path(name_or_path).expanduser()
+    if path.is_dir():
+        directory = path.resolve()
+    elif path.exists() or name_or_path.startswith((".", "/", "~")):
+        raise ZsbrError(f"model {name_or_path!r}: not a directory with a saved model (config.json, weights)")
+    else:
+        directory = _hub_snapshot(name_or_path)
+    if not (directory / "config.json").is_file():
+        raise ZsbrError(f"model {name_or_path!r}: {directory} has no config.json (write one with save_pretrained)")
+    return ModelFiles(
+        name_or_path=name_or_path,
+        directory=directory,
+        weights_sha256=_weights_sha256(directory, name_or_path),
+        is_tiny_random=(directory / TINY_MARKER).is_file(),
+    )
+
+
+def _hub_snapshot(name: str) -> Path:
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import HFValidationError, RepositoryNotFoundError
+
+    try:
+        return Path(snapshot_download(name, allow_patterns=_HUB_PATTERNS))
+    except HFValidationError as exc:
+        raise ZsbrError(f"model {name!r} is neither a local directory nor a valid hub name") from exc
+    except RepositoryNotFoundError as exc:
+        raise ZsbrError(f"model {name!r}: no such (public) model on the Hugging Face hub and no such directory") from exc
+    except OSError as exc:  # connection errors and missing cache entries are both OSErrors here
+        raise ZsbrError(
+            f"model {name!r}: the Hugging Face hub is unreachable and the model is not in the local cache; "
+            "download it where the hub is reachable (save_pretrained) and pass that directory instead, "
+            "or run `zsbr models tiny --out DIR` for tiny random test models"
+        ) from exc
+
+
+def _weights_sha256(directory: Path, name: str) -> str:
+    files = sorted({f for pattern in _WEIGHT_PATTERNS for f in directory.glob(pattern)})
+    if not files:
+        raise ZsbrError(f"model {name!r}: no weight files ({', '.join(_WEIGHT_PATTERNS)}) in {directory}")
+    digest = hashlib.sha256()
+    for file in files:
+        digest.update(file.name.encode())
+        with open(file, "rb") as handle:
+            for chunk in iter(lambda: handle.read(1 << 20), b""):
+                digest.update(chunk)
+    return digest.hexdigest()

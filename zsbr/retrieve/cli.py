@@ -1,0 +1,149 @@
+"""`zsbr task add|list|show|remove`, `zsbr retrieve TASK --dataset D`, `zsbr report TASK --dataset D`."""
+
+from __future__ import annotations
+
+import argparse
+
+from zsbr import catalog, db
+from zsbr.errors import ZsbrError
+from zsbr.warehouse import Warehouse
+
+
+def register(subparsers, common) -> None:
+    task = subparsers.add_parser("task", parents=[common], help="manage retrieval tasks (prompts and rules)")
+    actions = task.add_subparsers(dest="action", required=True, metavar="ACTION")
+    add = actions.add_parser("add", parents=[common], help="add a user task")
+    add.add_argument("name")
+    add.add_argument("--detect", action="append", required=True, help="detection prompt (repeat: ensemble)")
+    add.add_argument("--success", action="append", required=True, help="prompt describing success (repeat: ensemble)")
+    add.add_argument("--failure", action="append", required=True, help="prompt describing failure (repeat: ensemble)")
+    add.add_argument("--detector", default=None, help="detector name or directory (default: the catalog's)")
+    add.add_argument("--clip", default=None, help="CLIP name or directory (default: the catalog's)")
+    add.add_argument(
+        "--threshold", type=float, default=None,
+        help="detection score threshold (default: 0 for an OWLv2 detector name, else 0.1)",
+    )
+    add.add_argument("--frame-rule", default="last", help="last | mean_last:N | max")
+    add.add_argument("--camera", default=None, help="camera to score (default: the dataset's only one)")
+    add.add_argument("--crop", default="box", choices=("box", "whole"), help="whole: ablation, CLIP on the whole frame")
+    add.add_argument(
+        "--no-detection-rule", default="failure", choices=("failure", "whole_image"),
+        help="what an undetected frame means (whole_image: the paper's early variant)",
+    )
+    add.add_argument("--replace", action="store_true", help="overwrite a user task of the same name")
+    add.set_defaults(func=run_task)
+    for name, text in (("list", "list catalog and user tasks"), ("show", "show one task"), ("remove", "remove a user task")):
+        parser = actions.add_parser(name, parents=[common], help=text)
+        if name != "list":
+            parser.add_argument("name")
+        parser.set_defaults(func=run_task)
+
+    retrieve = subparsers.add_parser("retrieve", parents=[common], help="retrieve a task's successful episodes")
+    retrieve.add_argument("task")
+    retrieve.add_argument("--dataset", required=True)
+    _model_options(retrieve)
+    retrieve.add_argument("--camera", default=None, help="camera to score (default: the task's, else the only one)")
+    retrieve.add_argument("--metrics", action="store_true", help="print accuracy, precision, recall, F1")
+    retrieve.add_argument(
+        "--skip-incomplete", action="store_true",
+        help="write the episodes the cache can answer when some need crops it lacks",
+    )
+    retrieve.set_defaults(func=run_retrieve)
+
+    report = subparsers.add_parser("report", parents=[common], help="write an HTML page to inspect a retrieval")
+    report.add_argument("task")
+    report.add_argument("--dataset", required=True)
+    report.add_argument("--out", required=True, help="HTML file to write")
+    report.add_argument("--gallery", type=int, default=6, help="episodes shown at each end of the margin order")
+    report.set_defaults(func=run_report)
+
+
+def _model_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--detector", default=None, help="detector name or directory (default: the task's)")
+    parser.add_argument("--clip", default=None, help="CLIP name or directory (default: the task's)")
+    parser.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"), help="the cache's dtype")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="where the text encoders run")
+
+
+def run_task(args) -> int:
+    from zsbr.retrieve import tasks
+
+    con = db.connect(Warehouse(args.warehouse))
+    try:
+        if args.action == "add":
+            defaults = catalog.load().get("defaults", {})
+            detector = args.detector or defaults["detector"]
+            threshold = args.threshold
+            if threshold is None:
+                threshold = 0.0 if "owlv2" in detector.lower() else 0.1
+            task = tasks.Task(
+                name=args.name,
+                detect_prompts=tuple(args.detect),
+                success_prompts=tuple(args.success),
+                failure_prompts=tuple(args.failure),
+                detector=detector,
+                clip=args.clip or defaults["clip"],
+                threshold=threshold,
+                frame_rule=args.frame_rule,
+                camera=args.camera,
+                crop=args.crop,
+                no_detection_rule=args.no_detection_rule,
+            )
+            tasks.add_task(con, task, replace=args.replace)
+            print(f"added task {task.name} (its prompts are embedded by its first `zsbr retrieve`)")
+            print(task.describe())
+        elif args.action == "list":
+            for task in tasks.list_tasks(con):
+                print(f"{task.name:<24} {task.origin:<8} detect {' | '.join(task.detect_prompts)!r}")
+        elif args.action == "show":
+            print(tasks.get_task(con, args.name).describe())
+        else:
+            removed = tasks.remove_task(con, args.name)
+            print(f"removed task {args.name} and its {removed} retrieval row(s)")
+    finally:
+        con.close()
+    return 0
+
+
+def run_retrieve(args) -> int:
+    from zsbr.models import load_clip, load_detector
+    from zsbr.retrieve.metrics import format_metrics, retrieval_metrics
+    from zsbr.retrieve.retrieve import RetrieveConfig, retrieve
+    from zsbr.retrieve.tasks import get_task
+
+    config = RetrieveConfig(
+        task=args.task,
+        dataset=args.dataset,
+        detector=args.detector,
+        clip=args.clip,
+        dtype=args.dtype,
+        device=args.device,
+        camera=args.camera,
+        skip_incomplete=args.skip_incomplete,
+    )
+    con = db.connect(Warehouse(args.warehouse))
+    try:
+        task = get_task(con, config.task)
+        try:
+            detector = load_detector(config.detector or task.detector, config.dtype, config.device)
+            clip = load_clip(config.clip or task.clip, config.dtype, config.device)
+        except ZsbrError as exc:
+            raise ZsbrError(f"{exc} (retrieve takes the directories as --detector DIR --clip DIR)") from exc
+        print(retrieve(con, task, config, detector, clip))
+        if args.metrics:
+            print(format_metrics(retrieval_metrics(con, task.name, config.dataset)))
+    finally:
+        con.close()
+    return 0
+
+
+def run_report(args) -> int:
+    from zsbr.retrieve.report import write_report
+
+    con = db.connect(Warehouse(args.warehouse))
+    try:
+        path = write_report(con, args.task, args.dataset, args.out, gallery=args.gallery)
+    finally:
+        con.close()
+    print(f"wrote {path}")
+    return 0

@@ -1,0 +1,237 @@
+"""`zsbr report`: one self-contained HTML page to inspect a written retrieval before trusting it.
+
+The page holds the margin distribution split by ground truth (inline SVG), the metrics and
+coverage, and a gallery of the highest- and lowest-margin episodes: the scored frame with the
+chosen box drawn, and the crop CLIP saw (inline PNG). Nothing is loaded from elsewhere.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+from pathlib import Path
+
+from zsbr.errors import ZsbrError
+from zsbr.retrieve.metrics import retrieval_metrics
+from zsbr.retrieve.retrieve import tiny_models
+
+_GALLERY_SQL = """
+WITH decisions AS (
+    SELECT * FROM retrievals WHERE task = $task AND dataset = $dataset
+),
+
+scored AS (
+    SELECT * FROM task_frame_scores
+    WHERE task = $task AND dataset = $dataset AND recency = 0
+)
+
+SELECT
+    decisions.episode_id,
+    decisions.margin,
+    decisions.detected AS is_detected,
+    decisions.retrieved AS is_retrieved,
+    episodes.success_label,
+    scored.step_index,
+    scored.score,
+    scored.is_whole_image,
+    boxes.box_xyxy,
+    crops.crop_xyxy,
+    frames.image
+FROM decisions
+JOIN scored
+    ON scored.episode_id = decisions.episode_id
+    AND scored.detector_key = decisions.detector_key
+    AND scored.clip_key = decisions.clip_key
+LEFT JOIN episodes ON episodes.dataset = decisions.dataset AND episodes.episode_id = decisions.episode_id
+LEFT JOIN boxes
+    ON boxes.dataset = scored.dataset AND boxes.episode_id = scored.episode_id
+    AND boxes.step_index = scored.step_index AND boxes.camera = scored.camera
+    AND boxes.detector_key = scored.detector_key AND boxes.rank = scored.rank
+LEFT JOIN crops
+    ON crops.dataset = scored.dataset AND crops.episode_id = scored.episode_id
+    AND crops.step_index = scored.step_index AND crops.camera = scored.camera
+    AND crops.detector_key = scored.detector_key AND crops.rank = scored.rank
+    AND crops.clip_key = scored.clip_key
+JOIN frames
+    ON frames.dataset = scored.dataset AND frames.episode_id = scored.episode_id
+    AND frames.step_index = scored.step_index AND frames.camera = scored.camera
+WHERE list_contains($episodes, decisions.episode_id)
+"""
+
+_STYLE = """
+body { font-family: sans-serif; margin: 2em; color: #222; }
+table { border-collapse: collapse; margin: 1em 0; }
+td, th { border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: right; }
+th { background: #f3f3f3; }
+.warning { background: #fde2e2; border: 1px solid #e0a0a0; padding: 0.6em; }
+.gallery { display: flex; flex-wrap: wrap; gap: 1em; }
+.card { border: 1px solid #ccc; padding: 0.5em; width: 290px; font-size: 0.85em; }
+.card img { image-rendering: pixelated; border: 1px solid #eee; vertical-align: top; }
+.yes { color: #16794a; } .no { color: #a33; }
+"""
+
+
+def _png_data_uri(image) -> str:
+    buffer = io.BytesIO()
+    image.save(buffer, format="PNG")
+    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()
+
+
+def histogram_svg(groups: dict[str, list[float]], colors: dict[str, str], bins: int = 20) -> str:
+    """Overlaid margin histograms, one per group (e.g. success / failure / unlabelled)."""
+    values = [v for vs in groups.values() for v in vs]
+    if not values:
+        return "<p>No margins to plot (every episode lacks a margin).</p>"
+    low, high = min(values + [0.0]), max(values + [0.0])
+    width = (high - low) / bins or 1.0
+    counts = {
+        name: [sum(1 for v in vs if min(int((v - low) / width), bins - 1) == b) for b in range(bins)]
+        for name, vs in groups.items()
+    }
+    tallest = max(max(c) for c in counts.values()) or 1
+    w, h, pad = 640, 240, 30
+    bar = (w - 2 * pad) / bins
+    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h + 40}" role="img">']
+    for name, group_counts in counts.items():
+        for b, count in enumerate(group_counts):
+            if count:
+                height = (h - 2 * pad) * count / tallest
+                parts.append(
+                    f'<rect x="{pad + b * bar:.1f}" y="{h - pad - height:.1f}" width="{bar - 1:.1f}" '
+                    f'height="{height:.1f}" fill="{colors[name]}" fill-opacity="0.55"><title>{html.escape(name)}: '
+                    f"{count} in [{low + b * width:.4f}, {low + (b + 1) * width:.4f})</title></rect>"
+                )
+    zero = pad + (0.0 - low) / (width * bins) * (w - 2 * pad)
+    parts.append(f'<line x1="{zero:.1f}" y1="{pad / 2}" x2="{zero:.1f}" y2="{h - pad}" stroke="#000" stroke-dasharray="4"/>')
+    parts.append(f'<line x1="{pad}" y1="{h - pad}" x2="{w - pad}" y2="{h - pad}" stroke="#000"/>')
+    parts.append(f'<text x="{pad}" y="{h - 10}" font-size="11">{low:.4f}</text>')
+    parts.append(f'<text x="{w - pad}" y="{h - 10}" font-size="11" text-anchor="end">{high:.4f}</text>')
+    parts.append(f'<text x="{zero:.1f}" y="{pad / 2}" font-size="11" text-anchor="middle">margin 0</text>')
+    for i, name in enumerate(counts):
+        y = h + 12 + 14 * (i // 3)
+        x = pad + 200 * (i % 3)
+        parts.append(f'<rect x="{x}" y="{y - 9}" width="10" height="10" fill="{colors[name]}"/>')
+        parts.append(f'<text x="{x + 14}" y="{y}" font-size="12">{html.escape(name)} ({len(groups[name])})</text>')
+    parts.append("</svg>")
+    return "".join(parts)
+
+
+def _card(row: dict) -> str:
+    from PIL import Image, ImageDraw
+
+    frame = Image.open(io.BytesIO(row["image"])).convert("RGB")
+    scale = max(1, 256 // max(frame.size))  # small robot frames are drawn up to ~256 px
+    crop_html = "<em>whole frame scored</em>" if row["is_whole_image"] else "<em>crop not cached</em>"
+    if row["crop_xyxy"] is not None and not row["is_whole_image"]:
+        crop = frame.crop(tuple(row["crop_xyxy"]))
+        factor = max(1, 96 // max(crop.size))
+        crop_html = f'<img alt="crop" src="{_png_data_uri(crop.resize((crop.width * factor, crop.height * factor)))}">'
+    big = frame.resize((frame.width * scale, frame.height * scale), Image.NEAREST)
+    if row["box_xyxy"] is not None:
+        x0, y0, x1, y1 = (v * scale for v in row["box_xyxy"])
+        draw = ImageDraw.Draw(big)  # dark outside, bright inside: visible on any frame
+        draw.rectangle((x0 - 1, y0 - 1, x1 + 1, y1 + 1), outline=(0, 0, 0), width=3)
+        draw.rectangle((x0, y0, x1, y1), outline=(255, 230, 0), width=1)
+    label = {True: "success", False: "failure", None: "unlabelled"}[row["success_label"]]
+    margin = "n/a" if row["margin"] is None else f"{row['margin']:+.4f}"
+
+    def flag(value: bool, text: str) -> str:
+        return f'<span class="{"yes" if value else "no"}">{text} {"yes" if value else "no"}</span>'
+
+    return (
+        f'<div class="card"><b>{html.escape(row["episode_id"])}</b> step {row["step_index"]}<br>'
+        f'margin {margin}, score {row["score"]:.3f}<br>{flag(row["is_detected"], "detected")}, '
+        f'{flag(row["is_retrieved"], "retrieved")}, truth: {label}<br>'
+        f'<img alt="frame with chosen box" src="{_png_data_uri(big)}"> {crop_html}</div>'
+    )
+
+
+def _table(rows: list[tuple[str, object]]) -> str:
+    def show(value) -> str:
+        if isinstance(value, float):
+            return f"{value:.3f}"
+        return html.escape("n/a" if value is None else str(value))
+
+    return "<table>" + "".join(f"<tr><th>{html.escape(k)}</th><td>{show(v)}</td></tr>" for k, v in rows) + "</table>"
+
+
+def render_report(con, task_name: str, dataset: str, gallery: int = 6) -> str:
+    """The HTML page of the retrieval `zsbr retrieve` last wrote for (task, dataset)."""
+    from zsbr.retrieve.tasks import get_task
+
+    task = get_task(con, task_name)
+    metrics = retrieval_metrics(con, task_name, dataset)
+    if metrics is None:
+        raise ZsbrError(f"no retrieval of task {task_name!r} on dataset {dataset!r}: run `zsbr retrieve` first")
+    decisions = con.execute(
+        "SELECT r.episode_id, r.margin, e.success_label FROM retrievals r LEFT JOIN episodes e "
+        "USING (dataset, episode_id) WHERE r.task = $task AND r.dataset = $dataset ORDER BY r.margin DESC NULLS LAST",
+        {"task": task_name, "dataset": dataset},
+    ).fetchall()
+    groups = {"success": [], "failure": [], "unlabelled": []}
+    for _, margin, label in decisions:
+        if margin is not None and math.isfinite(margin):
+            groups[{True: "success", False: "failure", None: "unlabelled"}[label]].append(margin)
+    groups = {k: v for k, v in groups.items() if v} or groups
+    colors = {"success": "#2a9d5b", "failure": "#d1495b", "unlabelled": "#7a7a7a"}
+    with_margin = [d[0] for d in decisions if d[1] is not None]
+    shown = list(dict.fromkeys(with_margin[:gallery] + with_margin[::-1][:gallery]))
+    relation = con.execute(_GALLERY_SQL, {"task": task_name, "dataset": dataset, "episodes": shown})
+    columns = [d[0] for d in relation.description]
+    rows = {r["episode_id"]: r for r in (dict(zip(columns, values)) for values in relation.fetchall())}
+    highest = "".join(_card(rows[e]) for e in with_margin[:gallery] if e in rows)
+    lowest = "".join(_card(rows[e]) for e in with_margin[::-1][:gallery] if e in rows)
+    tiny = tiny_models(con, [metrics["detector_key"], metrics["clip_key"]])
+    warning = (
+        f'<p class="warning">Tiny random-weight models ({html.escape(", ".join(tiny))}): these scores are '
+        "meaningless; the page only shows that the pipeline runs.</p>"
+        if tiny
+        else ""
+    )
+    prompts = _table(
+        [
+            ("detect", " | ".join(task.detect_prompts)),
+            ("success", " | ".join(task.success_prompts)),
+            ("failure", " | ".join(task.failure_prompts)),
+            ("threshold", task.threshold),
+            ("rules", f"frame {task.frame_rule}, crop {task.crop}, no detection: {task.no_detection_rule}"),
+            ("detector", metrics["detector_key"]),
+            ("clip", metrics["clip_key"]),
+        ]
+    )
+    metric_rows = _table(
+        [(k, metrics[k]) for k in ("count_episodes", "count_labelled", "count_successes", "count_retrieved",
+                                   "accuracy", "precision", "recall", "f1", "count_true_positives",
+                                   "count_false_positives", "count_false_negatives", "count_true_negatives")]
+    )
+    title = f"zsbr retrieval: {task_name} on {dataset}"
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title><style>{_STYLE}</style></head>
+<body>
+<h1>{html.escape(title)}</h1>
+{warning}
+<h2>Task</h2>
+{prompts}
+<h2>Margin = sim(success) &minus; sim(failure), by ground truth</h2>
+{histogram_svg(groups, colors)}
+<h2>Metrics</h2>
+{metric_rows}
+<h2>Highest margins</h2>
+<div class="gallery">{highest}</div>
+<h2>Lowest margins</h2>
+<div class="gallery">{lowest}</div>
+</body></html>
+"""
+
+
+def write_report(con, task_name: str, dataset: str, out, gallery: int = 6) -> Path:
+    """Write the page atomically (temp file, then rename)."""
+    path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    page = render_report(con, task_name, dataset, gallery)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(page, encoding="utf-8")
+    tmp.replace(path)
+    return path

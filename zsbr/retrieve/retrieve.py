@@ -1,0 +1,230 @@
+"""Retrieve one task over one dataset: embed its prompts, evaluate the sql/ decisions, and
+replace that task's `retrievals` rows for the dataset in one transaction.
+
+Everything a retrieval reads comes from one detector key and one CLIP key: the views carry
+both keys and every query here binds them, so rows of different models never mix.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from zsbr import schemas
+from zsbr.db import insert, transaction
+from zsbr.errors import ZsbrError
+from zsbr.retrieve.prompts import embed_task_prompts
+from zsbr.retrieve.tasks import Task
+from zsbr.warehouse import check_identifier
+
+_EPISODE_SCORES = """
+SELECT * FROM task_episode_scores
+WHERE task = $task AND dataset = $dataset AND detector_key = $detector_key AND clip_key = $clip_key
+    AND camera = $camera
+"""
+
+
+@dataclass(frozen=True)
+class RetrieveConfig:
+    """`zsbr retrieve`: which task over which dataset, and which models embed its prompts."""
+
+    task: str
+    dataset: str
+    detector: str | None = None  # overrides the task's detector (e.g. a local directory)
+    clip: str | None = None  # overrides the task's CLIP model
+    dtype: str = "fp32"  # of both models; must match the cache's (the keys include it)
+    device: str = "cpu"  # where the text encoders run
+    camera: str | None = None  # overrides the task's camera
+    skip_incomplete: bool = False  # write the complete episodes when some need missing crops
+
+    def __post_init__(self):
+        check_identifier(self.task, "task name")
+        check_identifier(self.dataset, "dataset name")
+        if self.camera is not None:
+            check_identifier(self.camera, "camera")
+
+
+@dataclass
+class RetrievalSummary:
+    task: str
+    dataset: str
+    camera: str
+    detector_key: str
+    clip_key: str
+    count_episodes: int  # written to retrievals
+    count_retrieved: int
+    count_detected: int
+    count_skipped: int  # incomplete episodes left out (--skip-incomplete)
+    count_uncached: int  # episodes of the dataset with no cached frame
+    count_frames: int
+    count_frames_crop_cached: int
+    count_prompts_embedded: int
+    tiny_models: list[str] = field(default_factory=list)
+    seconds: dict = field(default_factory=dict)  # prompts (text encoders), sql, write, total
+
+    def __str__(self) -> str:
+        coverage = self.count_frames_crop_cached / self.count_frames if self.count_frames else 0.0
+        lines = [
+            f"retrieved {self.count_retrieved} of {self.count_episodes} episodes of {self.dataset!r} for task "
+            f"{self.task!r} (object detected in {self.count_detected}) in {self.seconds['total']:.2f} s "
+            f"(text encoders {self.seconds['prompts']:.2f} s, SQL {self.seconds['sql']:.2f} s, "
+            f"write {self.seconds['write']:.2f} s)",
+            f"  camera {self.camera}; detector {self.detector_key}; clip {self.clip_key}",
+            f"  crop coverage {coverage:.1%} of {self.count_frames} scored frames; "
+            f"{self.count_prompts_embedded} prompt(s) newly embedded",
+        ]
+        if self.count_skipped:
+            lines.append(
+                f"  skipped {self.count_skipped} episode(s) whose chosen box has no cached crop: "
+                f"`zsbr embed --fill-missing-crops --task {self.task} --dataset {self.dataset}` computes them"
+            )
+        if self.count_uncached:
+            lines.append(f"  {self.count_uncached} episode(s) of the dataset have no cached frame (run `zsbr embed`)")
+        if self.tiny_models:
+            lines.append(
+                f"  WARNING: tiny random-weight models ({', '.join(self.tiny_models)}): these scores are meaningless"
+            )
+        return "\n".join(lines)
+
+
+def tiny_models(con, keys: list[str]) -> list[str]:
+    """The keys among `keys` that the models table marks as tiny random test models."""
+    rows = con.execute(
+        "SELECT model_key FROM models WHERE is_tiny_random AND list_contains($keys, model_key) ORDER BY model_key",
+        {"keys": keys},
+    ).fetchall()
+    return [r[0] for r in rows]
+
+
+def cached_camera(con, dataset: str, detector_key: str, clip_key: str, camera: str | None) -> str:
+    """Check the dataset's cache holds this detector's boxes and this CLIP's embeddings; pick the camera."""
+    cameras = [
+        r[0]
+        for r in con.execute(
+            "SELECT DISTINCT camera FROM boxes WHERE dataset = $dataset AND detector_key = $key ORDER BY camera",
+            {"dataset": dataset, "key": detector_key},
+        ).fetchall()
+    ]
+    if not cameras:
+        cached = con.execute(
+            "SELECT DISTINCT boxes.detector_key, models.name_or_path FROM boxes "
+            "LEFT JOIN models ON models.model_key = boxes.detector_key WHERE boxes.dataset = $dataset",
+            {"dataset": dataset},
+        ).fetchall()
+        hint = (
+            "; cached detectors: " + ", ".join(f"{key} ({path})" for key, path in cached) + " (pass --detector)"
+            if cached
+            else f"; run `zsbr embed --dataset {dataset}` first"
+        )
+        raise ZsbrError(f"dataset {dataset!r} has no cached boxes from detector {detector_key}{hint}")
+    clip_rows = con.execute(
+        "SELECT (SELECT count(*) FROM crops WHERE dataset = $dataset AND clip_key = $key)"
+        " + (SELECT count(*) FROM frame_embeds WHERE dataset = $dataset AND clip_key = $key)",
+        {"dataset": dataset, "key": clip_key},
+    ).fetchall()[0][0]
+    if not clip_rows:
+        raise ZsbrError(
+            f"dataset {dataset!r} has no cached CLIP embeddings from {clip_key}: run `zsbr embed` with that "
+            "model, or pass the --clip the cache was built with"
+        )
+    if camera is not None:
+        if camera not in cameras:
+            raise ZsbrError(f"dataset {dataset!r}: camera {camera!r} is not cached (cached: {cameras})")
+        return camera
+    if len(cameras) > 1:
+        raise ZsbrError(f"dataset {dataset!r} has several cached cameras {cameras}: pass --camera")
+    return cameras[0]
+
+
+def episode_scores(con, task: str, dataset: str, detector_key: str, clip_key: str, camera: str) -> pa.Table:
+    """task_episode_scores of one retrieval, as Arrow."""
+    params = {"task": task, "dataset": dataset, "detector_key": detector_key, "clip_key": clip_key, "camera": camera}
+    return con.sql(_EPISODE_SCORES, params=params).to_arrow_table()
+
+
+def write_retrievals(con, scores: pa.Table, task: str, dataset: str) -> int:
+    """Make the task's rows for the dataset equal `scores` (task_episode_scores rows), in one
+    transaction: upsert every row, then delete the rows of episodes no longer scored.
+
+    (An upsert keeps the primary-key index as it is; deleting and re-inserting every row costs
+    DuckDB ~100 us a row in index maintenance: 10 s at 100k episodes.)
+    """
+    now = pa.scalar(datetime.now(timezone.utc), pa.timestamp("us", tz="UTC"))
+    rows = pa.table(
+        {
+            "task": scores["task"],
+            "dataset": scores["dataset"],
+            "episode_id": scores["episode_id"],
+            "margin": scores["margin"],
+            "detected": scores["detected"],
+            "retrieved": scores["retrieved"],
+            "detector_key": scores["detector_key"],
+            "clip_key": scores["clip_key"],
+            "computed_at": pa.repeat(now, scores.num_rows),
+        }
+    )
+    columns = [c for c in rows.column_names if c not in schemas.load("retrievals").key]
+    updates = ", ".join(f'"{c}" = excluded."{c}"' for c in columns)
+    with transaction(con):
+        written = insert(con, "retrievals", rows, f"ON CONFLICT DO UPDATE SET {updates}")
+        con.register("zsbr_scored_episodes", rows.select(["episode_id"]))
+        try:
+            con.execute(
+                "DELETE FROM retrievals WHERE task = $task AND dataset = $dataset "
+                "AND episode_id NOT IN (SELECT episode_id FROM zsbr_scored_episodes)",
+                {"task": task, "dataset": dataset},
+            )
+        finally:
+            con.unregister("zsbr_scored_episodes")
+    return written
+
+
+def retrieve(con, task: Task, config: RetrieveConfig, detector, clip) -> RetrievalSummary:
+    """Retrieve `task` over `config.dataset` with loaded models (their text side only runs)."""
+    clock = [time.perf_counter()]
+
+    def lap() -> float:
+        clock.append(time.perf_counter())
+        return clock[-1] - clock[-2]
+
+    camera = cached_camera(con, config.dataset, detector.model_key, clip.model_key, config.camera or task.camera)
+    count_embedded = embed_task_prompts(con, task, detector, clip)
+    seconds = {"prompts": lap()}
+    scores = episode_scores(con, task.name, config.dataset, detector.model_key, clip.model_key, camera)
+    seconds["sql"] = lap()
+    incomplete = pc.invert(scores["is_complete"])
+    count_incomplete = pc.sum(incomplete).as_py() or 0
+    if count_incomplete and not config.skip_incomplete:
+        raise ZsbrError(
+            f"task {task.name!r} on {config.dataset!r}: {count_incomplete} episode(s) need crops the cache lacks "
+            f"(view task_missing_crops); run `zsbr embed --fill-missing-crops --task {task.name} --dataset "
+            f"{config.dataset}`, or pass --skip-incomplete to write the other episodes only"
+        )
+    if count_incomplete:
+        scores = scores.filter(pc.invert(incomplete))
+    written = write_retrievals(con, scores, task.name, config.dataset)
+    seconds["write"] = lap()
+    count_dataset = con.execute(
+        "SELECT count(*) FROM episodes WHERE dataset = $dataset", {"dataset": config.dataset}
+    ).fetchall()[0][0]
+    return RetrievalSummary(
+        task=task.name,
+        dataset=config.dataset,
+        camera=camera,
+        detector_key=detector.model_key,
+        clip_key=clip.model_key,
+        count_episodes=written,
+        count_retrieved=pc.sum(scores["retrieved"]).as_py() or 0,
+        count_detected=pc.sum(scores["detected"]).as_py() or 0,
+        count_skipped=count_incomplete,
+        count_uncached=max(count_dataset - written - count_incomplete, 0),
+        count_frames=pc.sum(scores["count_frames"]).as_py() or 0,
+        count_frames_crop_cached=pc.sum(scores["count_frames_crop_cached"]).as_py() or 0,
+        count_prompts_embedded=count_embedded,
+        tiny_models=tiny_models(con, [detector.model_key, clip.model_key]),
+        seconds={**seconds, "total": time.perf_counter() - clock[0]},
+    )

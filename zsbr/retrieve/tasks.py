@@ -1,0 +1,173 @@
+"""Tasks: three prompt lists, the models that score them, and the decision rules.
+
+Catalog tasks (jobs/tasks.toml) are usable by name without `task add`: every command that reads
+tasks first syncs the catalog into the `tasks` table (origin = catalog). User tasks (origin =
+user) are added and removed with `zsbr task add/remove`; a user task cannot shadow a catalog one.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import asdict, dataclass, fields
+from datetime import datetime, timezone
+
+from zsbr import catalog, schemas
+from zsbr.db import insert, transaction
+from zsbr.errors import ZsbrError
+from zsbr.warehouse import check_identifier
+
+CROPS = ("box", "whole")
+NO_DETECTION_RULES = ("failure", "whole_image")
+ORIGINS = ("catalog", "user")
+_FRAME_RULE = re.compile(r"^(last|max|mean_last:([1-9][0-9]*))$")
+
+
+@dataclass(frozen=True)
+class Task:
+    """One task, validated on construction. Prompt tuples of several entries are ensembles."""
+
+    name: str
+    detect_prompts: tuple[str, ...]
+    success_prompts: tuple[str, ...]
+    failure_prompts: tuple[str, ...]
+    detector: str  # detector name or directory (its text encoder embeds detect_prompts)
+    clip: str  # CLIP name or directory
+    threshold: float  # on sigmoid(logit): 0.1 for OWL-ViT v1, 0 for OWLv2
+    frame_rule: str = "last"  # last | mean_last:N | max
+    camera: str | None = None  # None: the dataset's only camera
+    crop: str = "box"  # box | whole (ablation: CLIP on the whole frame)
+    no_detection_rule: str = "failure"  # failure | whole_image (the paper's early variant)
+    origin: str = "user"
+
+    def __post_init__(self):
+        check_identifier(self.name, "task name")
+        for role in ("detect_prompts", "success_prompts", "failure_prompts"):
+            object.__setattr__(self, role, _prompt_tuple(self.name, role, getattr(self, role)))
+        for what in ("detector", "clip"):
+            if not isinstance(getattr(self, what), str) or not getattr(self, what).strip():
+                raise ZsbrError(f"task {self.name}: {what} must name a model (hub name or directory)")
+        if not isinstance(self.threshold, (int, float)) or not 0 <= self.threshold <= 1:
+            raise ZsbrError(f"task {self.name}: threshold {self.threshold!r} is not a score in [0, 1]")
+        object.__setattr__(self, "threshold", float(self.threshold))
+        if not isinstance(self.frame_rule, str) or not _FRAME_RULE.match(self.frame_rule):
+            raise ZsbrError(f"task {self.name}: frame rule {self.frame_rule!r}: expected last, max or mean_last:N")
+        if self.camera is not None:
+            check_identifier(self.camera, f"task {self.name}: camera")
+        _check_choice(self.name, "crop", self.crop, CROPS)
+        _check_choice(self.name, "no_detection_rule", self.no_detection_rule, NO_DETECTION_RULES)
+        _check_choice(self.name, "origin", self.origin, ORIGINS)
+
+    def row(self) -> dict:
+        row = asdict(self)
+        for role in ("detect_prompts", "success_prompts", "failure_prompts"):
+            row[role] = list(row[role])
+        return row
+
+    def describe(self) -> str:
+        lines = [f"{self.name} ({self.origin})"]
+        for role in ("detect_prompts", "success_prompts", "failure_prompts"):
+            lines.append(f"  {role.split('_')[0]:<8} {' | '.join(getattr(self, role))}")
+        lines.append(f"  detector {self.detector} (threshold {self.threshold:g})")
+        lines.append(f"  clip     {self.clip}")
+        lines.append(
+            f"  rules    frame {self.frame_rule}, crop {self.crop}, no detection -> {self.no_detection_rule}"
+            f", camera {self.camera or '(the only one)'}"
+        )
+        return "\n".join(lines)
+
+
+def _prompt_tuple(task: str, role: str, value) -> tuple[str, ...]:
+    values = [value] if isinstance(value, str) else list(value or ())
+    if not values or not all(isinstance(v, str) and v.strip() for v in values):
+        raise ZsbrError(f"task {task}: {role} must be one or more non-empty prompts, got {value!r}")
+    return tuple(dict.fromkeys(v.strip() for v in values))
+
+
+def _check_choice(task: str, what: str, value, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ZsbrError(f"task {task}: {what} {value!r}: expected one of {choices}")
+
+
+_CATALOG_KEYS = {"detect": "detect_prompts", "success": "success_prompts", "failure": "failure_prompts"}
+
+
+def catalog_tasks() -> dict[str, Task]:
+    """The tasks of jobs/tasks.toml (defaults applied), validated."""
+    known = {f.name for f in fields(Task)} - {"name", "origin"}
+    tasks = {}
+    for name, spec in catalog.catalog_tasks().items():
+        spec = {_CATALOG_KEYS.get(k, k): v for k, v in spec.items()}
+        unknown = sorted(set(spec) - known)
+        if unknown:
+            raise ZsbrError(f"task catalog {catalog.CATALOG_PATH}: task {name}: unknown key(s) {unknown}")
+        tasks[name] = Task(name=name, origin="catalog", **spec)
+    return tasks
+
+
+def _write(con, tasks: list[Task]) -> None:
+    """Upsert rows; a row already there keeps its created_at."""
+    now = datetime.now(timezone.utc)
+    columns = [n for n in schemas.load("tasks").names if n not in ("name", "created_at")]
+    updates = ", ".join(f'"{c}" = excluded."{c}"' for c in columns)
+    insert(con, "tasks", [{**t.row(), "created_at": now} for t in tasks], f"ON CONFLICT (name) DO UPDATE SET {updates}")
+
+
+def sync_catalog(con) -> None:
+    """Make the `tasks` table's catalog rows equal jobs/tasks.toml, in one transaction."""
+    tasks = catalog_tasks()
+    clashes = [r[0] for r in con.execute("SELECT name FROM tasks WHERE origin = 'user'").fetchall() if r[0] in tasks]
+    if clashes:
+        raise ZsbrError(
+            f"user task(s) {clashes} now share a name with jobs/tasks.toml: `zsbr task remove` them or rename "
+            "the catalog entry"
+        )
+    with transaction(con):
+        con.execute("DELETE FROM tasks WHERE origin = 'catalog' AND NOT list_contains($names, name)", {"names": list(tasks)})
+        if tasks:
+            _write(con, list(tasks.values()))
+
+
+def _from_row(row: dict) -> Task:
+    row = {k: v for k, v in row.items() if k != "created_at"}
+    return Task(**{k: tuple(v) if k.endswith("_prompts") else v for k, v in row.items()})
+
+
+def list_tasks(con) -> list[Task]:
+    sync_catalog(con)
+    relation = con.execute("SELECT * FROM tasks ORDER BY origin, name")
+    columns = [d[0] for d in relation.description]
+    return [_from_row(dict(zip(columns, values))) for values in relation.fetchall()]
+
+
+def get_task(con, name: str) -> Task:
+    sync_catalog(con)
+    relation = con.execute("SELECT * FROM tasks WHERE name = $name", {"name": name})
+    rows = relation.fetchall()
+    if not rows:
+        known = [r[0] for r in con.execute("SELECT name FROM tasks ORDER BY name").fetchall()]
+        raise ZsbrError(f"no task {name!r} (known: {', '.join(known) or 'none'}; add one with `zsbr task add`)")
+    return _from_row(dict(zip([d[0] for d in relation.description], rows[0])))
+
+
+def add_task(con, task: Task, replace: bool = False) -> None:
+    if task.origin != "user":
+        raise ZsbrError(f"task {task.name}: only user tasks are added (catalog tasks live in jobs/tasks.toml)")
+    sync_catalog(con)
+    existing = [r[0] for r in con.execute("SELECT origin FROM tasks WHERE name = $name", {"name": task.name}).fetchall()]
+    if existing == ["catalog"]:
+        raise ZsbrError(f"task {task.name!r} is a catalog task (jobs/tasks.toml): choose another name")
+    if existing and not replace:
+        raise ZsbrError(f"task {task.name!r} exists: pass --replace to overwrite it")
+    _write(con, [task])
+
+
+def remove_task(con, name: str) -> int:
+    """Delete a user task and its retrievals in one transaction; returns the retrieval rows removed."""
+    task = get_task(con, name)
+    if task.origin == "catalog":
+        raise ZsbrError(f"task {name!r} is a catalog task: remove it from jobs/tasks.toml instead")
+    with transaction(con):
+        removed = con.execute("SELECT count(*) FROM retrievals WHERE task = $name", {"name": name}).fetchall()[0][0]
+        con.execute("DELETE FROM retrievals WHERE task = $name", {"name": name})
+        con.execute("DELETE FROM tasks WHERE name = $name", {"name": name})
+    return removed

@@ -1,0 +1,79 @@
+"""`zsbr generate TASK|mixed|demo` and `zsbr render FILE`: simulated datasets and their frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+DEMO_EPISODES = 20  # per task: 10 scripted successes, 10 failures
+DEMO_RENDER_SIZE = 256
+
+
+def register(subparsers, common) -> None:
+    from zsbr.sim.envs import SIM_TASKS
+
+    gen = subparsers.add_parser(
+        "generate",
+        parents=[common],
+        help="scripted robosuite episodes (successes and failures) as a robomimic HDF5 file",
+        description="TASK writes one file (--out FILE.hdf5); `mixed` writes one file per task into "
+        "--out DIR; `demo` is mixed with the small default and last frames rendered at 256 px.",
+    )
+    gen.add_argument("task", choices=[*SIM_TASKS, "mixed", "demo"])
+    gen.add_argument("--out", required=True, help="FILE.hdf5 for a task, a directory for mixed/demo")
+    gen.add_argument("--episodes", type=int, default=None, help=f"per task (default 100; demo {DEMO_EPISODES})")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    gen.add_argument("--noise", type=float, default=0.02, help="std of Gaussian action noise")
+    gen.add_argument("--success-fraction", type=float, default=0.5)
+    gen.add_argument("--valid-fraction", type=float, default=0.1)
+    gen.add_argument(
+        "--camera-obs", action="append", default=[], metavar="CAMERA",
+        help="also render CAMERA live into obs/CAMERA_image at every step (slow: ~100 ms a step)",
+    )
+    gen.add_argument("--camera-size", type=int, default=84)
+    gen.set_defaults(func=run_generate)
+
+    ren = subparsers.add_parser(
+        "render", parents=[common], help="render camera frames from a robomimic file's saved states"
+    )
+    ren.add_argument("path", metavar="FILE")
+    ren.add_argument("--camera", action="append", default=None, help="camera name (repeatable; default agentview)")
+    ren.add_argument("--size", type=int, default=256, help="square image size in pixels")
+    ren.add_argument("--frames", default="last", help="last | all | stride:N")
+    ren.set_defaults(func=run_render)
+
+
+def run_generate(args) -> int:
+    from zsbr.sim.generate import GenerateConfig, generate, generate_mixed
+    from zsbr.sim.render import RenderConfig, render_file
+
+    options = dict(
+        seed=args.seed,
+        workers=args.workers,
+        noise=args.noise,
+        success_fraction=args.success_fraction,
+        valid_fraction=args.valid_fraction,
+        camera_obs=tuple(args.camera_obs),
+        camera_size=args.camera_size,
+    )
+    if args.task in ("mixed", "demo"):
+        episodes = args.episodes or (DEMO_EPISODES if args.task == "demo" else 100)
+        summaries = generate_mixed(args.out, episodes, **options)
+    else:
+        summaries = [generate(GenerateConfig(task=args.task, episodes=args.episodes or 100, out=args.out, **options))]
+    for summary in summaries:
+        print(summary)
+    if args.task == "demo":
+        for summary in summaries:
+            print(render_file(RenderConfig(summary.out, ("agentview",), DEMO_RENDER_SIZE, "last")))
+        for summary in summaries:
+            name = Path(summary.out).stem
+            print(f"next: zsbr ingest robomimic {summary.out} --dataset demo --episode-prefix {name}_")
+    return 0
+
+
+def run_render(args) -> int:
+    from zsbr.sim.render import RenderConfig, render_file
+
+    print(render_file(RenderConfig(args.path, tuple(args.camera or ["agentview"]), args.size, args.frames)))
+    return 0

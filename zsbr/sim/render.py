@@ -1,0 +1,149 @@
+"""The render job: camera frames rendered from a robomimic file's saved sim states, written back.
+
+For each demo: load its `model_file` into the env (only when it differs from the last one
+loaded), then for each chosen step set the flattened state, forward the sim and render each
+camera, upright. `--frames all` writes `obs/<camera>_image` (T, H, W, 3), as robomimic stores
+images; `last` and `stride:N` write only the chosen frames to `frames/<camera>_image`
+(n, H, W, 3) with `frames/<camera>_step_index` (n,), which zsbr's ingest reads as frames rows.
+Rendering a camera replaces whatever frames of that camera the file held, in either layout.
+The file is rewritten through a temporary copy, so a failed render leaves it as it was.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from zsbr.errors import ZsbrError
+from zsbr.sim import envs
+
+RENDER_ATTR = "zsbr_render_config"
+_FRAMES = re.compile(r"^(last|all|stride:([1-9][0-9]*))$")
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    path: str
+    cameras: tuple[str, ...] = ("agentview",)
+    size: int = 256
+    frames: str = "last"  # last | all | stride:N (steps 0, N, 2N, ... and always the last)
+
+    def __post_init__(self):
+        if not _FRAMES.match(self.frames):
+            raise ZsbrError(f"--frames {self.frames!r}: use last, all or stride:N (N >= 1)")
+        if not 16 <= self.size <= 1024:
+            raise ZsbrError(f"--size {self.size}: use 16..1024 pixels")
+        if not self.cameras:
+            raise ZsbrError("render: name at least one --camera")
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+
+    def steps(self, num_steps: int) -> np.ndarray:
+        if self.frames == "last":
+            return np.array([num_steps - 1])
+        if self.frames == "all":
+            return np.arange(num_steps)
+        stride = int(self.frames.split(":")[1])
+        return np.unique(np.append(np.arange(0, num_steps, stride), num_steps - 1))
+
+
+def camera_image(env, camera: str, size: int) -> np.ndarray:
+    """One upright (H, W, 3) uint8 frame of `camera` at the sim's current (forwarded) state."""
+    try:
+        image = env.sim.render(camera_name=camera, width=size, height=size)
+    except ValueError as exc:  # MuJoCo: unknown camera name
+        raise ZsbrError(f"camera {camera!r}: {exc}") from exc
+    return np.ascontiguousarray(image[::-1])  # MuJoCo renders bottom row first
+
+
+def render_state(env, state: np.ndarray, camera: str, size: int) -> np.ndarray:
+    """One upright frame of `camera` at a flattened sim state."""
+    env.sim.set_state_from_flattened(state)
+    env.sim.forward()
+    return camera_image(env, camera, size)
+
+
+@dataclass
+class RenderSummary:
+    path: str
+    demos: int = 0
+    frames: int = 0
+    seconds: float = 0.0
+
+    def __str__(self) -> str:
+        rate = self.frames / self.seconds if self.seconds else 0.0
+        return f"rendered {self.frames} frames of {self.demos} demos into {self.path} ({self.seconds:.1f} s, {rate:.1f} frames/s)"
+
+
+def _demos(data: h5py.Group) -> list[str]:
+    return sorted((k for k in data if k.startswith("demo_")), key=lambda n: int(n.split("_")[1]))
+
+
+def _delete(group: h5py.Group, *names: str) -> None:
+    for name in names:
+        if name in group:
+            del group[name]
+
+
+def _replace(group: h5py.Group, name: str, values: np.ndarray) -> None:
+    _delete(group, name)
+    group.create_dataset(name, data=values)
+
+
+def render_file(config: RenderConfig, progress: bool = True) -> RenderSummary:
+    path = Path(config.path)
+    if not path.is_file():
+        raise ZsbrError(f"{path}: no such file")
+    started = time.perf_counter()
+    tmp_path = path.with_name(f".{path.name}.render.tmp")
+    shutil.copyfile(path, tmp_path)
+    summary = RenderSummary(str(path))
+    try:
+        with h5py.File(tmp_path, "r+") as file:
+            if "data" not in file or "env_args" not in file["data"].attrs:
+                raise ZsbrError(f"{path}: not a robomimic file (no data.attrs['env_args'])")
+            data = file["data"]
+            env = envs.make_env(json.loads(data.attrs["env_args"]), offscreen=True, camera_obs=False)
+            try:
+                loaded = None
+                for name in tqdm(_demos(data), desc=f"render {path.name}", disable=not progress):
+                    demo = data[name]
+                    if "states" not in demo or "model_file" not in demo.attrs:
+                        raise ZsbrError(f"{path}: {name} has no states or model_file to render from")
+                    if demo.attrs["model_file"] != loaded:
+                        loaded = demo.attrs["model_file"]
+                        envs.load_model(env, loaded)
+                    summary.frames += _render_demo(env, demo, config)
+                    summary.demos += 1
+            finally:
+                env.close()
+            data.attrs[RENDER_ATTR] = json.dumps(asdict(config), sort_keys=True)
+        os.replace(tmp_path, path)
+    finally:
+        tmp_path.unlink(missing_ok=True)
+    summary.seconds = time.perf_counter() - started
+    return summary
+
+
+def _render_demo(env, demo: h5py.Group, config: RenderConfig) -> int:
+    states = demo["states"][()]
+    steps = config.steps(len(states))
+    for camera in config.cameras:
+        images = np.stack([render_state(env, states[t], camera, config.size) for t in steps])
+        # one layout per camera, so ingest never sees two frames for one (step, camera)
+        if config.frames == "all":
+            _delete(demo, f"frames/{camera}_image", f"frames/{camera}_step_index")
+            _replace(demo, f"obs/{camera}_image", images)
+        else:
+            _delete(demo, f"obs/{camera}_image", f"next_obs/{camera}_image")
+            _replace(demo, f"frames/{camera}_image", images)
+            _replace(demo, f"frames/{camera}_step_index", steps.astype(np.int64))
+    return len(steps) * len(config.cameras)

@@ -1,0 +1,197 @@
+"""The training run's configuration: one dataclass per section, validated on construction.
+
+Defaults are robomimic's BC-RNN-GMM for low-dimensional observations (`bc_config.py` with the
+`bc_rnn` template): 2-layer LSTM of 400 units, no MLP after it, a 5-mode GMM head with softplus
+scales floored at 1e-4 and low-noise evaluation, Adam at 1e-4, batches of 100 sequences of 10.
+A config file (TOML or JSON) holds any of the sections; unknown keys are errors. Every run saves
+the resolved config as config.json beside its outputs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from zsbr.errors import ZsbrError
+from zsbr.warehouse import check_identifier
+
+SELECTIONS = ("all", "success_only", "retrieved")
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent.parent / "jobs" / "train" / "bc_rnn_gmm.toml"
+
+
+def _require(condition: bool, message: str) -> None:
+    if not condition:
+        raise ZsbrError(f"train config: {message}")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    # robomimic's low-dim keys; each is a steps column obs_<key> and a robosuite observation <key>
+    obs_keys: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
+    seq_length: int = 10  # steps per training sequence; ends padded by repeating the last step
+    normalize_obs: bool = False  # robomimic's hdf5_normalize_obs; stats travel in the checkpoint
+    loss_on_padding: bool = True  # robomimic trains on the repeated end steps too; false masks them out
+    max_resident_steps: int = 1_000_000  # steps held in memory at once; more data is streamed in chunks
+
+    def __post_init__(self):
+        object.__setattr__(self, "obs_keys", tuple(self.obs_keys))
+        _require(len(self.obs_keys) > 0, "data.obs_keys is empty")
+        _require(len(set(self.obs_keys)) == len(self.obs_keys), f"data.obs_keys repeats a key: {self.obs_keys}")
+        _require(self.seq_length >= 1, f"data.seq_length must be >= 1, got {self.seq_length}")
+        _require(self.max_resident_steps >= 1, "data.max_resident_steps must be >= 1")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    rnn_type: str = "LSTM"  # LSTM | GRU
+    rnn_layers: int = 2
+    rnn_hidden: int = 400  # robomimic uses 1000 with image observations
+    mlp_dims: tuple[int, ...] = ()  # layers between the RNN and the GMM head (robomimic: none)
+    gmm_modes: int = 5
+    min_std: float = 1e-4  # added to every mode's scale
+    std_activation: str = "softplus"  # softplus | exp
+    low_noise_eval: bool = True  # at evaluation every mode's scale is min_std-small (1e-4)
+
+    def __post_init__(self):
+        object.__setattr__(self, "mlp_dims", tuple(self.mlp_dims))
+        _require(self.rnn_type in ("LSTM", "GRU"), f"policy.rnn_type {self.rnn_type!r} is not LSTM or GRU")
+        _require(self.rnn_layers >= 1 and self.rnn_hidden >= 1, "policy.rnn_layers and rnn_hidden must be >= 1")
+        _require(all(d >= 1 for d in self.mlp_dims), f"policy.mlp_dims must be positive: {self.mlp_dims}")
+        _require(self.gmm_modes >= 1, f"policy.gmm_modes must be >= 1, got {self.gmm_modes}")
+        _require(self.min_std > 0, f"policy.min_std must be > 0, got {self.min_std}")
+        _require(self.std_activation in ("softplus", "exp"), f"policy.std_activation {self.std_activation!r}")
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    lr: float = 1e-4
+    weight_decay: float = 0.0  # robomimic's regularization.L2
+    batch_size: int = 100
+    max_grad_norm: float = 0.0  # 0: no clipping (robomimic's default)
+
+    def __post_init__(self):
+        _require(self.lr > 0, f"optim.lr must be > 0, got {self.lr}")
+        _require(self.weight_decay >= 0 and self.max_grad_norm >= 0, "optim.weight_decay/max_grad_norm must be >= 0")
+        _require(self.batch_size >= 1, f"optim.batch_size must be >= 1, got {self.batch_size}")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    steps: int = 0  # gradient steps to run; 0: bounded by epochs only
+    epochs: int = 0  # passes over every sequence start; 0: bounded by steps only
+    seed: int = 0
+    checkpoint_every_epochs: int = 50  # besides the last checkpoint, always written
+    num_threads: int = 0  # torch intra-op threads; 0: torch's default
+    device: str = "cpu"
+
+    def __post_init__(self):
+        _require(self.steps >= 0 and self.epochs >= 0, "run.steps and run.epochs must be >= 0")
+        _require(self.steps > 0 or self.epochs > 0, "bound the run: set run.steps or run.epochs (--steps/--epochs)")
+        _require(self.checkpoint_every_epochs >= 1, "run.checkpoint_every_epochs must be >= 1")
+        _require(self.num_threads >= 0, "run.num_threads must be >= 0")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    horizon: int = 400  # environment steps per rollout
+    rnn_reset_every: int = 0  # restart the RNN state every N steps (robomimic: rnn.horizon); 0: seq_length
+
+    def __post_init__(self):
+        _require(self.horizon >= 1, f"eval.horizon must be >= 1, got {self.horizon}")
+        _require(self.rnn_reset_every >= 0, "eval.rnn_reset_every must be >= 0")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    dataset: str
+    selection: str
+    task: str | None = None  # the retrieval task, for --selection retrieved
+    data: DataConfig = field(default_factory=DataConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    run: RunConfig = field(default_factory=lambda: RunConfig(steps=200_000))  # robomimic: 2000 epochs x 100 steps
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self):
+        check_identifier(self.dataset, "dataset name")
+        _require(self.selection in SELECTIONS, f"selection {self.selection!r} is not one of {SELECTIONS}")
+        if self.selection == "retrieved":
+            _require(self.task is not None, "--selection retrieved needs --task")
+            check_identifier(self.task, "task name")
+        else:
+            _require(self.task is None, f"--task applies to --selection retrieved only, not {self.selection}")
+
+    @property
+    def rnn_reset_every(self) -> int:
+        return self.eval.rnn_reset_every or self.data.seq_length
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def save(self, path: Path) -> None:
+        path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def from_dict(cls, spec: dict, source: str = "config") -> "TrainConfig":
+        sections = {"data": DataConfig, "policy": PolicyConfig, "optim": OptimConfig, "run": RunConfig, "eval": EvalConfig}
+        top = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(spec) - top
+        if unknown:
+            raise ZsbrError(f"{source}: unknown key(s) {sorted(unknown)} (expected {sorted(top)})")
+        kwargs = {k: v for k, v in spec.items() if k not in sections}
+        for name, section in sections.items():
+            if name in spec:
+                kwargs[name] = _section(section, spec[name], f"{source} [{name}]")
+        try:
+            return cls(**kwargs)
+        except TypeError as exc:
+            raise ZsbrError(f"{source}: {exc}") from exc
+
+    @classmethod
+    def load(cls, path: Path) -> "TrainConfig":
+        return cls.from_dict(read_config_file(path), str(path))
+
+
+def _section(section: type, values: dict, where: str):
+    names = {f.name for f in dataclasses.fields(section)}
+    if not isinstance(values, dict) or set(values) - names:
+        bad = sorted(set(values) - names) if isinstance(values, dict) else values
+        raise ZsbrError(f"{where}: unknown key(s) {bad} (expected some of {sorted(names)})")
+    try:
+        return section(**values)
+    except TypeError as exc:
+        raise ZsbrError(f"{where}: {exc}") from exc
+
+
+def read_config_file(path: Path) -> dict:
+    """A TOML or JSON config file as a dict."""
+    try:
+        text = Path(path).read_text()
+        return json.loads(text) if Path(path).suffix == ".json" else tomllib.loads(text)
+    except (OSError, ValueError) as exc:  # tomllib.TOMLDecodeError and JSONDecodeError are ValueErrors
+        raise ZsbrError(f"config {path}: {exc}") from exc
+
+
+def build_config(
+    dataset: str,
+    selection: str,
+    task: str | None = None,
+    config_path: Path | None = DEFAULT_CONFIG_PATH,
+    steps: int | None = None,
+    epochs: int | None = None,
+) -> TrainConfig:
+    """The config file's sections with the command line's dataset, selection, task and bounds on top.
+
+    --steps or --epochs given alone replaces the file's bounds (the other becomes unbounded).
+    """
+    spec = read_config_file(config_path) if config_path else {}
+    for key in ("dataset", "selection", "task"):
+        if key in spec:
+            raise ZsbrError(f"config {config_path}: {key!r} comes from the command line, not the config file")
+    spec = {**spec, "dataset": dataset, "selection": selection, "task": task}
+    if steps is not None or epochs is not None:
+        spec["run"] = {**spec.get("run", {}), "steps": steps or 0, "epochs": epochs or 0}
+    return TrainConfig.from_dict(spec, str(config_path or "command line"))

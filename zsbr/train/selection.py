@@ -1,0 +1,147 @@
+"""Which episodes a run trains on: all, the ground-truth successes, or what a retrieval chose.
+
+Episodes are read from the dataset's episodes.parquet files; retrieval decisions from the
+`retrievals` table in zsbr.duckdb (opened read-only). The trainer sees only the result.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import duckdb
+import pyarrow.dataset as pads
+
+from zsbr.errors import ZsbrError
+from zsbr.warehouse import Warehouse
+
+RETRIEVED_SQL = """
+SELECT episode_id, retrieved
+FROM retrievals
+WHERE task = $task AND dataset = $dataset
+"""
+
+
+@dataclass
+class Selection:
+    dataset: str
+    selection: str
+    task: str | None
+    episode_ids: list[str]  # sorted
+    num_steps: dict[str, int]  # of the selected episodes
+    env_metas: list[str] = field(default_factory=list)  # distinct env_meta JSON of the selected episodes, most common first
+    dataset_episodes: int = 0
+    labelled_successes: int = 0  # among the selected episodes
+    retrieval: dict | None = None  # accuracy, precision, recall against success_label where labelled
+
+    @property
+    def total_steps(self) -> int:
+        return sum(self.num_steps.values())
+
+    def to_dict(self) -> dict:
+        return {
+            "dataset": self.dataset,
+            "selection": self.selection,
+            "task": self.task,
+            "count_episodes": len(self.episode_ids),
+            "count_steps": self.total_steps,
+            "count_dataset_episodes": self.dataset_episodes,
+            "count_labelled_successes": self.labelled_successes,
+            "retrieval": self.retrieval,
+            "env_metas": self.env_metas,
+            "episode_ids": self.episode_ids,
+        }
+
+    def __str__(self) -> str:
+        text = (
+            f"{self.selection}: {len(self.episode_ids)} of {self.dataset_episodes} episodes of {self.dataset!r} "
+            f"({self.total_steps} steps, {self.labelled_successes} labelled successes)"
+        )
+        if self.retrieval and self.retrieval["accuracy"] is not None:
+            text += f", retrieval accuracy {self.retrieval['accuracy']:.1%} on {self.retrieval['count_labelled']} labelled"
+        return text
+
+
+def dataset_episodes(warehouse: Warehouse, dataset: str) -> list[dict]:
+    """Every episode of `dataset`: episode_id, num_steps, success_label, env_meta."""
+    files = [str(d / "episodes.parquet") for d in warehouse.source_dirs(dataset)]
+    if not files:
+        known = sorted({d.parent.name for d in warehouse.source_dirs()})
+        raise ZsbrError(f"dataset {dataset!r} is not in warehouse {warehouse.root} (datasets: {known or 'none'})")
+    table = pads.dataset(files, format="parquet").to_table(
+        columns=["episode_id", "num_steps", "success_label", "env_meta"],
+        filter=pads.field("dataset") == dataset,
+    )
+    return table.to_pylist()
+
+
+def retrieval_decisions(warehouse: Warehouse, task: str, dataset: str) -> dict[str, bool]:
+    if not warehouse.db_path.exists():
+        raise ZsbrError(f"{warehouse.db_path} does not exist: run the retrieval for task {task!r} first")
+    try:
+        con = duckdb.connect(str(warehouse.db_path), read_only=True)
+    except duckdb.Error as exc:
+        raise ZsbrError(f"cannot open {warehouse.db_path} read-only: {exc}") from exc
+    try:
+        rows = con.execute(RETRIEVED_SQL, {"task": task, "dataset": dataset}).fetchall()
+    except duckdb.CatalogException as exc:
+        raise ZsbrError(f"{warehouse.db_path} has no retrievals table: run the retrieval for task {task!r} first") from exc
+    finally:
+        con.close()
+    if not rows:
+        raise ZsbrError(f"no retrievals for task {task!r} on dataset {dataset!r}: run the retrieval first")
+    return dict(rows)
+
+
+def select(warehouse: Warehouse, dataset: str, selection: str, task: str | None = None) -> Selection:
+    episodes = {row["episode_id"]: row for row in dataset_episodes(warehouse, dataset)}
+    retrieval = None
+    if selection == "all":
+        chosen = list(episodes)
+    elif selection == "success_only":
+        unlabelled = [e for e, row in episodes.items() if row["success_label"] is None]
+        if len(unlabelled) == len(episodes):
+            raise ZsbrError(f"dataset {dataset!r} has no success labels: --selection success_only needs them")
+        chosen = [e for e, row in episodes.items() if row["success_label"]]
+    elif selection == "retrieved":
+        decisions = retrieval_decisions(warehouse, task, dataset)
+        unknown = sorted(set(decisions) - set(episodes))
+        if unknown:
+            raise ZsbrError(
+                f"retrievals for task {task!r} name {len(unknown)} episode(s) not in dataset {dataset!r} "
+                f"(e.g. {unknown[0]!r}): the retrieval is stale, rerun it"
+            )
+        chosen = [e for e, retrieved in decisions.items() if retrieved]
+        retrieval = retrieval_quality(decisions, episodes)
+    else:
+        raise ZsbrError(f"unknown selection {selection!r}")
+    if not chosen:
+        raise ZsbrError(f"--selection {selection} chose no episodes of dataset {dataset!r}")
+    chosen.sort()
+    metas = Counter(episodes[e]["env_meta"] for e in chosen if episodes[e]["env_meta"])
+    return Selection(
+        dataset=dataset,
+        selection=selection,
+        task=task,
+        episode_ids=chosen,
+        num_steps={e: int(episodes[e]["num_steps"]) for e in chosen},
+        env_metas=[meta for meta, _ in metas.most_common()],
+        dataset_episodes=len(episodes),
+        labelled_successes=sum(bool(episodes[e]["success_label"]) for e in chosen),
+        retrieval=retrieval,
+    )
+
+
+def retrieval_quality(decisions: dict[str, bool], episodes: dict[str, dict]) -> dict:
+    """Accuracy, precision and recall of the decisions against success_label, where labelled."""
+    pairs = [(decisions[e], bool(episodes[e]["success_label"])) for e in decisions if episodes[e]["success_label"] is not None]
+    tp = sum(r and s for r, s in pairs)
+    retrieved = sum(r for r, _ in pairs)
+    positives = sum(s for _, s in pairs)
+    return {
+        "count_decisions": len(decisions),
+        "count_labelled": len(pairs),
+        "accuracy": sum(r == s for r, s in pairs) / len(pairs) if pairs else None,
+        "precision": tp / retrieved if retrieved else None,
+        "recall": tp / positives if positives else None,
+    }

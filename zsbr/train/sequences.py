@@ -1,0 +1,135 @@
+"""Training sequences over the selected episodes, batched and streamed in bounded memory.
+
+As robomimic's SequenceDataset with pad_seq_length=True and no frame stacking: every step of an
+episode starts one sequence of seq_length steps; a sequence running past the episode's end is
+padded by repeating the last step's observation and action (and the pad mask says which steps
+are real). Episodes are loaded in chunks of at most max_resident_steps steps; each epoch
+shuffles the episodes across chunks and the sequences within a chunk. When everything fits in
+one chunk it is read once and kept.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from zsbr.train.normalize import Moments, ObsNormalizer
+from zsbr.train.steps import EpisodeArrays, StepsReader
+
+
+@dataclass
+class Batch:
+    obs: np.ndarray  # (B, S, D) float32: the obs keys concatenated in config order
+    actions: np.ndarray  # (B, S, A) float32
+    mask: np.ndarray  # (B, S) bool: False on padding
+
+
+class Chunk:
+    """Episodes laid end to end; every row is the start of one sequence."""
+
+    def __init__(self, episodes: list[EpisodeArrays], obs_keys: tuple[str, ...], normalizer: ObsNormalizer):
+        self.obs = np.concatenate(
+            [np.concatenate([normalizer(k, e.obs[k]) for k in obs_keys], axis=1) for e in episodes]
+        ).astype(np.float32)
+        self.actions = np.concatenate([e.actions for e in episodes]).astype(np.float32)
+        lengths = np.array([e.num_steps for e in episodes])
+        # the last row of each row's episode, for padding
+        self.episode_last = np.repeat(np.cumsum(lengths) - 1, lengths)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def batch(self, starts: np.ndarray, seq_length: int) -> Batch:
+        wanted = starts[:, None] + np.arange(seq_length)[None, :]
+        last = self.episode_last[starts][:, None]
+        rows = np.minimum(wanted, last)
+        return Batch(self.obs[rows], self.actions[rows], wanted <= last)
+
+
+class SequenceDataset:
+    """The selected episodes of one dataset as shuffled batches of padded sequences."""
+
+    def __init__(
+        self,
+        reader: StepsReader,
+        num_steps: dict[str, int],
+        seq_length: int,
+        batch_size: int,
+        max_resident_steps: int,
+    ):
+        self.reader = reader
+        self.num_steps = dict(num_steps)
+        self.seq_length = seq_length
+        self.batch_size = batch_size
+        self.max_resident_steps = max_resident_steps
+        self.normalizer = ObsNormalizer()
+        self._resident: Chunk | None = None
+        first = reader.read([next(iter(self.num_steps))], self.num_steps)[0]
+        self.obs_dims = {k: first.obs[k].shape[1] for k in reader.obs_keys}
+        self.action_dim = first.actions.shape[1]
+
+    def __repr__(self) -> str:
+        return (
+            f"SequenceDataset({len(self.num_steps)} episodes, {self.num_samples} sequences of "
+            f"{self.seq_length}, batch {self.batch_size}, obs {self.obs_dims}, action {self.action_dim})"
+        )
+
+    @property
+    def num_samples(self) -> int:
+        return sum(self.num_steps.values())
+
+    @property
+    def batches_per_epoch(self) -> int:
+        return sum(-(-sum(self.num_steps[e] for e in c) // self.batch_size) for c in self._plan(list(self.num_steps)))
+
+    def _plan(self, order: list[str]) -> list[list[str]]:
+        """Consecutive episodes of `order` grouped into chunks of at most max_resident_steps steps."""
+        chunks, current, size = [], [], 0
+        for episode_id in order:
+            n = self.num_steps[episode_id]
+            if current and size + n > self.max_resident_steps:
+                chunks.append(current)
+                current, size = [], 0
+            current.append(episode_id)
+            size += n
+        return chunks + [current] if current else chunks
+
+    def _chunks(self, order: list[str]) -> Iterator[Chunk]:
+        plan = self._plan(order)
+        if len(plan) == 1:
+            if self._resident is None:
+                self._resident = self._load(sorted(plan[0]))
+            yield self._resident
+            return
+        for episode_ids in plan:
+            yield self._load(episode_ids)
+
+    def _load(self, episode_ids: list[str]) -> Chunk:
+        return Chunk(self.reader.read(episode_ids, self.num_steps), self.reader.obs_keys, self.normalizer)
+
+    def moments(self) -> dict[str, Moments]:
+        """Per obs key, the moments over every selected step (one streamed pass)."""
+        merged: dict[str, Moments] = {}
+        for episode_ids in self._plan(sorted(self.num_steps)):
+            for episode in self.reader.read(episode_ids, self.num_steps):
+                for key, values in episode.obs.items():
+                    m = Moments.of(values)
+                    merged[key] = merged[key].merge(m) if key in merged else m
+        return merged
+
+    def fit_normalizer(self) -> ObsNormalizer:
+        """Normalise observations from here on by the statistics of the selected steps."""
+        self.normalizer = ObsNormalizer.from_moments(self.moments())
+        self._resident = None
+        return self.normalizer
+
+    def epoch(self, rng: np.random.Generator) -> Iterator[Batch]:
+        """One pass over every sequence start, in random order."""
+        order = list(self.num_steps)
+        rng.shuffle(order)
+        for chunk in self._chunks(order):
+            starts = rng.permutation(len(chunk))
+            for i in range(0, len(starts), self.batch_size):
+                yield chunk.batch(starts[i : i + self.batch_size], self.seq_length)
