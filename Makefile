@@ -57,7 +57,7 @@ bench-retrieve: install
 	$(PY) bench/retrieve.py
 
 bench-train: install
-	$(PY) bench/train.py
+	$(PY) bench/train.py --threads 1
 
 demo: install
 	$(PY) jobs/demo.py
