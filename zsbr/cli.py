@@ -8,6 +8,7 @@ returns an exit code. Heavy imports (torch, tensorflow, robosuite) stay inside `
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import os
 import sys
@@ -24,6 +25,17 @@ COMMAND_MODULES = (
     "zsbr.evaluate.cli",
     "zsbr.retrieve.cli",
 )
+
+
+def config_fields(config_class, args: argparse.Namespace, exclude: tuple[str, ...] = (), **overrides) -> dict:
+    """The fields of a job's config dataclass that the parsed arguments name (flags are spelled
+    like the fields), less `exclude`, plus `overrides`."""
+    values = {
+        f.name: getattr(args, f.name)
+        for f in dataclasses.fields(config_class)
+        if hasattr(args, f.name) and f.name not in exclude
+    }
+    return {**values, **overrides}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from zsbr.cli import config_fields
 from zsbr.embed.config import DEFAULT_CLIP, DEFAULT_DETECTOR, EmbedConfig
 from zsbr.errors import ZsbrError
 from zsbr.warehouse import Warehouse, check_identifier
@@ -39,20 +40,7 @@ def run(args) -> int:
         raise ZsbrError("--dataset is required (which dataset's frames to embed)")
     from zsbr.embed.job import run_embed
 
-    config = EmbedConfig(
-        dataset=args.dataset,
-        detector=args.detector,
-        clip=args.clip,
-        frames=args.frames,
-        camera=args.camera,
-        dtype=args.dtype,
-        device=args.device,
-        top_k=args.top_k,
-        k_crop=args.k_crop,
-        all_patches=args.all_patches,
-        batch_size=args.batch_size,
-    )
-    print(run_embed(warehouse, config))
+    print(run_embed(warehouse, EmbedConfig(**config_fields(EmbedConfig, args))))
     return 0
 
 

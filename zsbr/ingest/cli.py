@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from zsbr import db
+from zsbr.cli import config_fields
 from zsbr.ingest import IngestConfig, ingest_source
 from zsbr.warehouse import Warehouse
 
@@ -26,10 +27,7 @@ def register(subparsers, common) -> None:
 
 
 def run(args) -> int:
-    options = {"png_level": args.png_level} if args.format == "robomimic" else {"split": args.split}
-    config = IngestConfig(
-        format=args.format, path=args.path, dataset=args.dataset, episode_prefix=args.episode_prefix, **options
-    )
+    config = IngestConfig(**config_fields(IngestConfig, args))
     warehouse = Warehouse(args.warehouse)
     summary = ingest_source(warehouse, config, force=args.force)
     db.connect(warehouse).close()  # views now include the new source

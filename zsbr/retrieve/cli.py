@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from zsbr import catalog, db
+from zsbr.cli import config_fields
 from zsbr.errors import ZsbrError
 from zsbr.warehouse import Warehouse
 
@@ -111,16 +112,7 @@ def run_retrieve(args) -> int:
     from zsbr.retrieve.retrieve import RetrieveConfig, retrieve
     from zsbr.retrieve.tasks import get_task
 
-    config = RetrieveConfig(
-        task=args.task,
-        dataset=args.dataset,
-        detector=args.detector,
-        clip=args.clip,
-        dtype=args.dtype,
-        device=args.device,
-        camera=args.camera,
-        skip_incomplete=args.skip_incomplete,
-    )
+    config = RetrieveConfig(**config_fields(RetrieveConfig, args))
     con = db.connect(Warehouse(args.warehouse))
     try:
         task = get_task(con, config.task)

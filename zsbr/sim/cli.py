@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from zsbr.cli import config_fields
+
 DEMO_EPISODES = 20  # per task: 10 scripted successes, 10 failures
 DEMO_RENDER_SIZE = 256
 
@@ -47,14 +49,8 @@ def run_generate(args) -> int:
     from zsbr.sim.generate import GenerateConfig, generate, generate_mixed
     from zsbr.sim.render import RenderConfig, render_file
 
-    options = dict(
-        seed=args.seed,
-        workers=args.workers,
-        noise=args.noise,
-        success_fraction=args.success_fraction,
-        valid_fraction=args.valid_fraction,
-        camera_obs=tuple(args.camera_obs),
-        camera_size=args.camera_size,
+    options = config_fields(
+        GenerateConfig, args, exclude=("task", "episodes", "out"), camera_obs=tuple(args.camera_obs)
     )
     if args.task in ("mixed", "demo"):
         episodes = args.episodes or (DEMO_EPISODES if args.task == "demo" else 100)
