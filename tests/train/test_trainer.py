@@ -47,7 +47,8 @@ def test_checkpoint_reloads_bit_identically(ingested, tmp_path):
     gmm_a, _ = second.policy(obs)
     gmm_b, _ = reloaded.policy(obs)
     assert torch.equal(gmm_a.means, gmm_b.means) and torch.equal(gmm_a.scales, gmm_b.scales)
-    assert reloaded.normalizer.stats == first.normalizer.stats and reloaded.progress == {"step": 6, "epoch": 3, "samples": 81}
+    assert reloaded.normalizer.stats == first.normalizer.stats and reloaded.progress == first.progress
+    assert (first.progress["step"], first.progress["epoch"], first.progress["samples"]) == (6, 3, 81)
     saved = optimizer.state_dict()["state"]
     for key, state in reloaded.optimizer_state["state"].items():
         assert all(torch.equal(state[k], saved[key][k]) for k in ("exp_avg", "exp_avg_sq"))

@@ -191,7 +191,16 @@ def build_config(
     for key in ("dataset", "selection", "task"):
         if key in spec:
             raise ZsbrError(f"config {config_path}: {key!r} comes from the command line, not the config file")
-    spec = {**spec, "dataset": dataset, "selection": selection, "task": task}
-    if steps is not None or epochs is not None:
-        spec["run"] = {**spec.get("run", {}), "steps": steps or 0, "epochs": epochs or 0}
+    spec = _with_bounds({**spec, "dataset": dataset, "selection": selection, "task": task}, steps, epochs)
     return TrainConfig.from_dict(spec, str(config_path or "command line"))
+
+
+def with_bounds(config: TrainConfig, steps: int | None = None, epochs: int | None = None) -> TrainConfig:
+    """`config` with --steps or --epochs in place of its bounds (unchanged when neither is given)."""
+    return TrainConfig.from_dict(_with_bounds(config.to_dict(), steps, epochs), "command line")
+
+
+def _with_bounds(spec: dict, steps: int | None, epochs: int | None) -> dict:
+    if steps is None and epochs is None:
+        return spec
+    return {**spec, "run": {**spec.get("run", {}), "steps": steps or 0, "epochs": epochs or 0}}

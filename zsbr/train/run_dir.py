@@ -4,7 +4,7 @@
     selection.json          the selected episode ids, counts, retrieval quality, env_meta
     metrics.jsonl           one line per epoch (and one for a final partial epoch)
     summary.json            written when training ends
-    checkpoints/            step_<N>.pt every few epochs, last.pt at the end
+    checkpoints/            last.pt at every epoch's end (the resume point), step_<N>.pt every few epochs
     eval/<name>.json        one file per evaluation (its config, every trial, the summary)
     eval/<name>_videos/     optional rollout videos
 """

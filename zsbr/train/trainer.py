@@ -1,13 +1,20 @@
 """Train BC-RNN-GMM on the selected episodes of a dataset and write the run directory.
 
 select episodes -> steps from Parquet -> padded sequences -> Adam on the GMM negative
-log-likelihood; metrics per epoch, checkpoints every few epochs and at the end.
+log-likelihood; metrics per epoch, last.pt at the end of every epoch (the resume point) and
+step_<N>.pt every few epochs.
+
+A run resumes exactly: a checkpoint holds the sampler's random state at the start of its epoch
+and how many of that epoch's batches were done, so `resume` replays the epoch's order, skips
+the done batches and goes on; an interrupted run, resumed, ends with the same weights as one
+that was never interrupted.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -16,17 +23,33 @@ from tqdm import tqdm
 
 from zsbr.errors import ZsbrError
 from zsbr.train import checkpoint, run_dir
-from zsbr.train.config import TrainConfig
+from zsbr.train.config import TrainConfig, with_bounds
 from zsbr.train.policy import BCRNNGMM
-from zsbr.train.selection import select
+from zsbr.train.selection import Selection, select
 from zsbr.train.sequences import SequenceDataset
 from zsbr.train.steps import StepsReader
 from zsbr.warehouse import Warehouse
 
 
+@dataclass
+class Progress:
+    """Where a run stands; saved in every checkpoint."""
+
+    step: int = 0
+    samples: int = 0
+    epoch: int = 0  # epochs begun
+    epoch_batches: int = 0  # batches done in `epoch` when it is unfinished; 0 when it is complete
+    epoch_losses: list[float] = field(default_factory=list)  # the unfinished epoch's losses so far
+    rng_state: dict | None = None  # sampler state at the start of the unfinished epoch, or of the next one
+
+    def to_dict(self) -> dict:
+        return {"step": self.step, "samples": self.samples, "epoch": self.epoch, "epoch_batches": self.epoch_batches,
+                "epoch_losses": list(self.epoch_losses), "rng_state": self.rng_state}
+
+
 def _prepare_out(out: Path) -> None:
     if out.exists() and any(out.iterdir()):
-        raise ZsbrError(f"--out {out} is not empty: choose a new run directory")
+        raise ZsbrError(f"--out {out} is not empty: choose a new run directory, or continue it with --resume {out}")
     (out / run_dir.CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
 
 
@@ -35,41 +58,113 @@ def _estimated_steps(config: TrainConfig, batches_per_epoch: int) -> int:
     return min(b for b in (config.run.steps, config.run.epochs * batches_per_epoch) if b > 0)
 
 
+def _dataset(warehouse: Warehouse, config: TrainConfig, selection: Selection) -> SequenceDataset:
+    reader = StepsReader(warehouse, config.dataset, config.data.obs_keys)
+    return SequenceDataset(
+        reader, selection.num_steps, config.data.seq_length, config.optim.batch_size, config.data.max_resident_steps
+    )
+
+
+def _optimizer(policy: BCRNNGMM, config: TrainConfig) -> torch.optim.Optimizer:
+    return torch.optim.Adam(policy.parameters(), lr=config.optim.lr, weight_decay=config.optim.weight_decay)
+
+
+def _set_threads(config: TrainConfig) -> None:
+    if config.run.num_threads:
+        torch.set_num_threads(config.run.num_threads)
+
+
 def train(warehouse: Warehouse, config: TrainConfig, out: Path, progress: bool = True) -> dict:
     """Run one training run into `out` (which must be new or empty); returns the summary."""
     out = Path(out)
     started = time.perf_counter()
     selection = select(warehouse, config.dataset, config.selection, config.task)
-    reader = StepsReader(warehouse, config.dataset, config.data.obs_keys)
-    data = SequenceDataset(
-        reader, selection.num_steps, config.data.seq_length, config.optim.batch_size, config.data.max_resident_steps
-    )
+    data = _dataset(warehouse, config, selection)
     _prepare_out(out)
     config.save(out / run_dir.CONFIG_FILE)
     run_dir.write_json(out / run_dir.SELECTION_FILE, selection.to_dict())
     if config.data.normalize_obs:
         data.fit_normalizer()
-
-    if config.run.num_threads:
-        torch.set_num_threads(config.run.num_threads)
+    _set_threads(config)
     torch.manual_seed(config.run.seed)
-    rng = np.random.default_rng(config.run.seed)
-    device = torch.device(config.run.device)
-    policy = BCRNNGMM(data.obs_dims, data.action_dim, config.policy).to(device)
-    optimizer = torch.optim.Adam(policy.parameters(), lr=config.optim.lr, weight_decay=config.optim.weight_decay)
+    policy = BCRNNGMM(data.obs_dims, data.action_dim, config.policy).to(torch.device(config.run.device))
+    state = Progress(rng_state=np.random.default_rng(config.run.seed).bit_generator.state)
+    return _loop(out, config, selection, data, policy, _optimizer(policy, config), state, started, progress)
 
+
+def resume(warehouse: Warehouse, out: Path, steps: int | None = None, epochs: int | None = None,
+           progress: bool = True) -> dict:
+    """Continue the run in `out` from its last checkpoint, interrupted or finished; --steps or
+    --epochs raise its bounds. The selection must still be the one the run started with."""
+    out = Path(out)
+    started = time.perf_counter()
+    last = out / run_dir.CHECKPOINT_DIR / run_dir.LAST_CHECKPOINT
+    if not (out / run_dir.CONFIG_FILE).is_file() or not last.is_file():
+        raise ZsbrError(f"--resume {out}: not a run directory with a checkpoint ({run_dir.CONFIG_FILE} and "
+                        f"{run_dir.CHECKPOINT_DIR}/{run_dir.LAST_CHECKPOINT})")
+    ckpt = checkpoint.load(last)
+    if ckpt.progress.get("rng_state") is None:
+        raise ZsbrError(f"--resume {out}: {last} was written by a zsbr that did not save the sampler state; "
+                        "it can be evaluated but not resumed")
+    config = with_bounds(ckpt.config, steps, epochs)
+    selection = select(warehouse, config.dataset, config.selection, config.task)
+    started_with = run_dir.read_json(out, run_dir.SELECTION_FILE)["episode_ids"]
+    if selection.episode_ids != started_with:
+        raise ZsbrError(
+            f"--resume {out}: the {config.selection} selection of {config.dataset!r} is now "
+            f"{len(selection.episode_ids)} episodes, the run started on {len(started_with)} different ones; "
+            "start a new run"
+        )
+    data = _dataset(warehouse, config, selection)
+    data.normalizer = ckpt.normalizer
+    state = Progress(**ckpt.progress)
+    _truncate_metrics(out / run_dir.METRICS_FILE, state)
+    (out / run_dir.SUMMARY_FILE).unlink(missing_ok=True)
+    config.save(out / run_dir.CONFIG_FILE)
+    _set_threads(config)
+    policy = ckpt.policy.to(torch.device(config.run.device)).train()
+    optimizer = _optimizer(policy, config)
+    optimizer.load_state_dict(ckpt.optimizer_state)
+    return _loop(out, config, selection, data, policy, optimizer, state, started, progress)
+
+
+def _truncate_metrics(path: Path, state: Progress) -> None:
+    """Keep the metrics of the epochs the checkpoint completed; later lines are redone."""
+    completed = state.epoch - 1 if state.epoch_batches else state.epoch
+    lines = path.read_text().splitlines() if path.exists() else []
+    kept = [line for line in lines if json.loads(line)["epoch"] <= completed]
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(line + "\n" for line in kept))
+    tmp.replace(path)
+
+
+def _loop(out: Path, config: TrainConfig, selection: Selection, data: SequenceDataset, policy: BCRNNGMM,
+          optimizer: torch.optim.Optimizer, state: Progress, started: float, progress: bool) -> dict:
+    device = torch.device(config.run.device)
+    rng = np.random.default_rng()
     max_steps = config.run.steps or float("inf")  # 0: unbounded
     max_epochs = config.run.epochs or float("inf")
-    step = samples = epoch = 0
-    bar = tqdm(total=_estimated_steps(config, data.batches_per_epoch), unit="step",
+    bar = tqdm(total=_estimated_steps(config, data.batches_per_epoch), initial=state.step, unit="step",
                desc=f"train {config.selection}", disable=not progress)
     metrics_path = out / run_dir.METRICS_FILE
-    while step < max_steps and epoch < max_epochs:
-        epoch += 1
-        epoch_started, losses, partial = time.perf_counter(), [], False
-        for batch in data.epoch(rng):
-            if step >= max_steps:
-                partial = True
+    first_step = state.step
+
+    def save(name: str) -> None:
+        checkpoint.save(out / run_dir.CHECKPOINT_DIR / name, policy, optimizer, config, data.normalizer,
+                        state.to_dict())
+
+    while state.step < max_steps and (state.epoch < max_epochs or state.epoch_batches):
+        if not state.epoch_batches:  # a new epoch
+            state.epoch += 1
+        epoch_started = time.perf_counter()
+        rng.bit_generator.state = state.rng_state
+        batches = data.epoch(rng)
+        for _ in range(state.epoch_batches):  # replay the order; skip what was done
+            next(batches)
+        unfinished = False
+        for batch in batches:
+            if state.step >= max_steps:
+                unfinished = True
                 break
             obs = torch.from_numpy(batch.obs).to(device)
             actions = torch.from_numpy(batch.actions).to(device)
@@ -80,44 +175,51 @@ def train(warehouse: Warehouse, config: TrainConfig, out: Path, progress: bool =
             if config.optim.max_grad_norm:
                 torch.nn.utils.clip_grad_norm_(policy.parameters(), config.optim.max_grad_norm)
             optimizer.step()
-            losses.append(loss.item())
-            if not np.isfinite(losses[-1]):
-                raise ZsbrError(f"training diverged at step {step + 1}: loss {losses[-1]} (lower optim.lr?)")
-            step += 1
-            samples += len(batch.actions)
+            state.epoch_losses.append(loss.item())
+            if not np.isfinite(state.epoch_losses[-1]):
+                raise ZsbrError(f"training diverged at step {state.step + 1}: loss {state.epoch_losses[-1]} "
+                                "(lower optim.lr?)")
+            state.step += 1
+            state.epoch_batches += 1
+            state.samples += len(batch.actions)
             bar.update()
-            bar.set_postfix(epoch=epoch, loss=f"{losses[-1]:.3f}")
+            bar.set_postfix(epoch=state.epoch, loss=f"{state.epoch_losses[-1]:.3f}")
         row = {
-            "epoch": epoch,
-            "step": step,
-            "samples": samples,
-            "loss": float(np.mean(losses)),
+            "epoch": state.epoch,
+            "step": state.step,
+            "samples": state.samples,
+            "loss": float(np.mean(state.epoch_losses)),
             "wall_s": round(time.perf_counter() - epoch_started, 3),
-            "partial": partial,
+            "partial": unfinished,
         }
+        if not unfinished:
+            state.epoch_batches, state.epoch_losses = 0, []
+            state.rng_state = rng.bit_generator.state
         with metrics_path.open("a") as f:
             f.write(json.dumps(row) + "\n")
-        progress_now = {"step": step, "epoch": epoch, "samples": samples}
-        if epoch % config.run.checkpoint_every_epochs == 0:
-            checkpoint.save(out / run_dir.CHECKPOINT_DIR / run_dir.checkpoint_name(step), policy, optimizer,
-                            config, data.normalizer, progress_now)
+        save(run_dir.LAST_CHECKPOINT)
+        if not unfinished and state.epoch % config.run.checkpoint_every_epochs == 0:
+            save(run_dir.checkpoint_name(state.step))
     bar.close()
-    checkpoint.save(out / run_dir.CHECKPOINT_DIR / run_dir.LAST_CHECKPOINT, policy, optimizer, config,
-                    data.normalizer, progress_now)
-    seconds = time.perf_counter() - started
+    return _write_summary(out, config, selection, state, state.step - first_step, time.perf_counter() - started)
+
+
+def _write_summary(out: Path, config: TrainConfig, selection: Selection, state: Progress, steps_done: int,
+                   seconds: float) -> dict:
+    metrics = [json.loads(line) for line in (out / run_dir.METRICS_FILE).read_text().splitlines()]
     summary = {
         "dataset": config.dataset,
         "selection": config.selection,
         "task": config.task,
         "count_episodes": len(selection.episode_ids),
         "count_steps_data": selection.total_steps,
-        "steps": step,
-        "epochs": epoch,
-        "samples": samples,
-        "final_epoch_loss": row["loss"],
-        "first_epoch_loss": json.loads(metrics_path.read_text().splitlines()[0])["loss"],
-        "wall_s": round(seconds, 2),
-        "steps_per_s": round(step / seconds, 3),
+        "steps": state.step,
+        "epochs": state.epoch,
+        "samples": state.samples,
+        "final_epoch_loss": metrics[-1]["loss"],
+        "first_epoch_loss": metrics[0]["loss"],
+        "wall_s": round(seconds, 2),  # this invocation's: a resumed run counts from the resume
+        "steps_per_s": round(steps_done / seconds, 3),
     }
     run_dir.write_json(out / run_dir.SUMMARY_FILE, summary)
     return summary
