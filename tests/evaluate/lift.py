@@ -18,12 +18,15 @@ def lift_env_args() -> dict:
     return env_args(SimTask("lift", "Lift", policy="random"))
 
 
-def write_lift_hdf5(path: Path, episodes: int = 3, steps: int = 12, seed: int = 0) -> Path:
+def write_lift_hdf5(path: Path, episodes: int = 3, steps: int = 12, seed: int = 0,
+                    cameras: tuple[str, ...] = (), image_size: int = 32) -> Path:
+    """With `cameras`, every step also stores obs/<camera>_image rendered upright at image_size."""
     from zsbr.evaluate.env import make_env, observation
     from zsbr.sim.episode import reseed
+    from zsbr.sim.render import camera_image
 
     env_args = lift_env_args()
-    env = make_env(env_args)
+    env = make_env(env_args, offscreen=bool(cameras))
     rng = np.random.default_rng(seed)
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
@@ -35,11 +38,14 @@ def write_lift_hdf5(path: Path, episodes: int = 3, steps: int = 12, seed: int = 
             demo = data.create_group(f"demo_{i}")
             demo.attrs["num_samples"] = steps
             demo.attrs["model_file"] = env.sim.model.get_xml()
-            states, actions, obs = [], [], {k: [] for k in OBS_KEYS}
+            states, actions = [], []
+            obs = {k: [] for k in (*OBS_KEYS, *(f"{c}_image" for c in cameras))}
             for _ in range(steps):
                 states.append(env.sim.get_state().flatten())
                 for k, v in observation(raw, OBS_KEYS).items():
                     obs[k].append(v)
+                for camera in cameras:
+                    obs[f"{camera}_image"].append(camera_image(env, camera, image_size))
                 action = rng.uniform(-1, 1, env.action_dim)
                 actions.append(action)
                 raw, _, _, _ = env.step(action)

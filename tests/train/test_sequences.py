@@ -9,7 +9,7 @@ from zsbr.train.steps import EpisodeArrays, StepsReader
 
 def _episode(name, n, offset):
     steps = np.arange(n, dtype=np.float32)[:, None] + offset
-    return EpisodeArrays(name, {"a": steps, "b": -steps}, np.repeat(steps, 2, axis=1))
+    return EpisodeArrays(name, {"a": steps, "b": -steps}, np.repeat(steps, 2, axis=1), {})
 
 
 def test_sequences_pad_at_episode_ends_by_repeating_the_last_step():

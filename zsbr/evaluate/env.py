@@ -15,6 +15,9 @@ import numpy as np
 from zsbr.errors import ZsbrError
 
 ROBOSUITE_ENV_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
+# robosuite draws some object sizes (Lift's cube) from env.rng while it builds the model, once per
+# env (resets keep the model); a fixed construction seed makes every worker build the same env
+CONSTRUCTION_SEED = 0
 OBS_ALIASES = {"object": "object-state"}
 
 
@@ -45,7 +48,7 @@ def make_env(env_meta: dict, offscreen: bool = False):
         kwargs["controller_configs"] = refactor_composite_controller_config(controller, robot, ["right"])
     kwargs.update(has_renderer=False, has_offscreen_renderer=offscreen, use_camera_obs=False,
                   ignore_done=True, use_object_obs=True)
-    return make_sim_env({**env_meta, "env_kwargs": kwargs}, offscreen=offscreen)
+    return make_sim_env({**env_meta, "env_kwargs": kwargs}, offscreen=offscreen, seed=CONSTRUCTION_SEED)
 
 
 def observation(raw: dict, keys: tuple[str, ...]) -> dict[str, np.ndarray]:

@@ -18,7 +18,8 @@ from zsbr.errors import ZsbrError
 from zsbr.evaluate.agent import Agent
 from zsbr.evaluate.env import make_env, observation, parse_env_meta
 from zsbr.evaluate.stats import wilson_interval
-from zsbr.sim.episode import reseed
+from zsbr.sim.episode import IMAGE_SUFFIX, reseed
+from zsbr.sim.render import camera_image
 from zsbr.train import checkpoint, run_dir
 
 VIDEO_CAMERA = "agentview"
@@ -79,7 +80,10 @@ def rollout(env, agent: Agent, seed: int, horizon: int, frames: list | None = No
     agent.reset(seed)
     total_reward, success, steps = 0.0, False, 0
     for steps in range(1, horizon + 1):
-        raw, reward, _, _ = env.step(agent.act(observation(raw, agent.obs_keys)))
+        obs = observation(raw, agent.obs_keys)
+        for camera, shape in agent.image_shapes.items():
+            obs[camera + IMAGE_SUFFIX] = camera_image(env, camera, shape[0])
+        raw, reward, _, _ = env.step(agent.act(obs))
         total_reward += float(reward)
         if frames is not None:
             frames.append(env.sim.render(camera_name=VIDEO_CAMERA, width=VIDEO_SIZE, height=VIDEO_SIZE)[::-1])
@@ -98,7 +102,7 @@ class _Worker:
         torch.set_num_threads(1)  # one observation per step: more threads only contend with the env
         ckpt = checkpoint.load(job.checkpoint_path)
         self.agent = Agent(ckpt)
-        self.env = make_env(env_meta, offscreen=video_dir is not None)
+        self.env = make_env(env_meta, offscreen=video_dir is not None or bool(self.agent.image_shapes))
         self.job, self.horizon, self.video_dir = job, horizon, video_dir
 
     def __call__(self, trial: int) -> dict:

@@ -1,6 +1,7 @@
 """Checkpoints: the policy's weights with everything needed to rebuild and run it.
 
-A checkpoint holds the run's config, the observation layout (keys and widths, in order), the
+A checkpoint holds the run's config, the observation layout (keys and widths, in order, and
+each camera's frame shape), the
 action width, the observation statistics, the optimizer state and the progress counters. It is
 written to a temporary file and renamed, so a crash never leaves a half-written checkpoint.
 """
@@ -38,6 +39,7 @@ def save(path: Path, policy: BCRNNGMM, optimizer: torch.optim.Optimizer, config:
         "zsbr_version": __version__,
         "config": config.to_dict(),
         "obs_dims": dict(policy.obs_dims),
+        "image_shapes": {camera: list(shape) for camera, shape in policy.image_shapes.items()},
         "action_dim": policy.action_dim,
         "normalizer": normalizer.stats,
         "progress": dict(progress),
@@ -57,7 +59,7 @@ def load(path: Path) -> Checkpoint:
     if payload.get("format") != FORMAT:
         raise ZsbrError(f"checkpoint {path} has format {payload.get('format')!r}; this zsbr reads format {FORMAT}")
     config = TrainConfig.from_dict(payload["config"], f"checkpoint {path}")
-    policy = BCRNNGMM(payload["obs_dims"], payload["action_dim"], config.policy)
+    policy = BCRNNGMM(payload["obs_dims"], payload["action_dim"], config.policy, payload.get("image_shapes"))
     policy.load_state_dict(payload["model"])
     policy.eval()
     return Checkpoint(config, policy, ObsNormalizer(payload["normalizer"]), payload["progress"], payload["optimizer"])

@@ -31,6 +31,9 @@ def _require(condition: bool, message: str) -> None:
 class DataConfig:
     # robomimic's low-dim keys; each is a steps column obs_<key> and a robosuite observation <key>
     obs_keys: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
+    # frames cameras fed to the policy as images (robosuite observation <camera>_image); each needs a
+    # frame at every step (ingest obs/<camera>_image: zsbr generate --camera-obs or zsbr render --frames all)
+    cameras: tuple[str, ...] = ()
     seq_length: int = 10  # steps per training sequence; ends padded by repeating the last step
     normalize_obs: bool = False  # robomimic's hdf5_normalize_obs; stats travel in the checkpoint
     loss_on_padding: bool = True  # robomimic trains on the repeated end steps too; false masks them out
@@ -38,8 +41,10 @@ class DataConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "obs_keys", tuple(self.obs_keys))
-        _require(len(self.obs_keys) > 0, "data.obs_keys is empty")
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        _require(len(self.obs_keys) + len(self.cameras) > 0, "data.obs_keys and data.cameras are both empty")
         _require(len(set(self.obs_keys)) == len(self.obs_keys), f"data.obs_keys repeats a key: {self.obs_keys}")
+        _require(len(set(self.cameras)) == len(self.cameras), f"data.cameras repeats a camera: {self.cameras}")
         _require(self.seq_length >= 1, f"data.seq_length must be >= 1, got {self.seq_length}")
         _require(self.max_resident_steps >= 1, "data.max_resident_steps must be >= 1")
 
@@ -54,9 +59,18 @@ class PolicyConfig:
     min_std: float = 1e-4  # added to every mode's scale
     std_activation: str = "softplus"  # softplus | exp
     low_noise_eval: bool = True  # at evaluation every mode's scale is min_std-small (1e-4)
+    # image encoder, one per camera (robomimic: ResNet18 conv -> spatial softmax(32) -> linear(64));
+    # here a small conv stack, cheaper on a CPU: 3x3 convs of these widths, the first two of stride 2
+    conv_channels: tuple[int, ...] = (32, 64, 64)
+    keypoints: int = 32  # spatial-softmax keypoints (each an expected x, y)
+    image_feature_dim: int = 64  # features per camera, concatenated with the low-dim observations
 
     def __post_init__(self):
         object.__setattr__(self, "mlp_dims", tuple(self.mlp_dims))
+        object.__setattr__(self, "conv_channels", tuple(self.conv_channels))
+        _require(len(self.conv_channels) > 0 and all(c >= 1 for c in self.conv_channels),
+                 f"policy.conv_channels must be positive widths: {self.conv_channels}")
+        _require(self.keypoints >= 1 and self.image_feature_dim >= 1, "policy.keypoints and image_feature_dim must be >= 1")
         _require(self.rnn_type in ("LSTM", "GRU"), f"policy.rnn_type {self.rnn_type!r} is not LSTM or GRU")
         _require(self.rnn_layers >= 1 and self.rnn_hidden >= 1, "policy.rnn_layers and rnn_hidden must be >= 1")
         _require(all(d >= 1 for d in self.mlp_dims), f"policy.mlp_dims must be positive: {self.mlp_dims}")

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from zsbr.errors import ZsbrError
 from zsbr.train.normalize import Moments, ObsNormalizer
 from zsbr.train.steps import EpisodeArrays, StepsReader
 
@@ -24,16 +25,18 @@ class Batch:
     obs: np.ndarray  # (B, S, D) float32: the obs keys concatenated in config order
     actions: np.ndarray  # (B, S, A) float32
     mask: np.ndarray  # (B, S) bool: False on padding
+    images: dict[str, np.ndarray]  # camera -> (B, S, H, W, 3) uint8
 
 
 class Chunk:
     """Episodes laid end to end; every row is the start of one sequence."""
 
     def __init__(self, episodes: list[EpisodeArrays], obs_keys: tuple[str, ...], normalizer: ObsNormalizer):
-        self.obs = np.concatenate(
-            [np.concatenate([normalizer(k, e.obs[k]) for k in obs_keys], axis=1) for e in episodes]
-        ).astype(np.float32)
         self.actions = np.concatenate([e.actions for e in episodes]).astype(np.float32)
+        self.obs = np.concatenate(
+            [np.concatenate([normalizer(k, e.obs[k]) for k in obs_keys] or [e.actions[:, :0]], axis=1) for e in episodes]
+        ).astype(np.float32)
+        self.images = {c: np.concatenate([e.images[c] for e in episodes]) for c in episodes[0].images}
         lengths = np.array([e.num_steps for e in episodes])
         # the last row of each row's episode, for padding
         self.episode_last = np.repeat(np.cumsum(lengths) - 1, lengths)
@@ -45,7 +48,7 @@ class Chunk:
         wanted = starts[:, None] + np.arange(seq_length)[None, :]
         last = self.episode_last[starts][:, None]
         rows = np.minimum(wanted, last)
-        return Batch(self.obs[rows], self.actions[rows], wanted <= last)
+        return Batch(self.obs[rows], self.actions[rows], wanted <= last, {c: v[rows] for c, v in self.images.items()})
 
 
 class SequenceDataset:
@@ -66,14 +69,18 @@ class SequenceDataset:
         self.max_resident_steps = max_resident_steps
         self.normalizer = ObsNormalizer()
         self._resident: Chunk | None = None
+        if reader.cameras:
+            reader.check_frames(self.num_steps)
         first = reader.read([next(iter(self.num_steps))], self.num_steps)[0]
         self.obs_dims = {k: first.obs[k].shape[1] for k in reader.obs_keys}
+        self.image_shapes = {c: tuple(first.images[c].shape[1:]) for c in reader.cameras}
         self.action_dim = first.actions.shape[1]
 
     def __repr__(self) -> str:
         return (
             f"SequenceDataset({len(self.num_steps)} episodes, {self.num_samples} sequences of "
-            f"{self.seq_length}, batch {self.batch_size}, obs {self.obs_dims}, action {self.action_dim})"
+            f"{self.seq_length}, batch {self.batch_size}, obs {self.obs_dims}, images {self.image_shapes}, "
+            f"action {self.action_dim})"
         )
 
     @property
@@ -107,13 +114,21 @@ class SequenceDataset:
             yield self._load(episode_ids)
 
     def _load(self, episode_ids: list[str]) -> Chunk:
-        return Chunk(self.reader.read(episode_ids, self.num_steps), self.reader.obs_keys, self.normalizer)
+        episodes = self.reader.read(episode_ids, self.num_steps)
+        for episode in episodes:
+            for camera, shape in self.image_shapes.items():
+                if episode.images[camera].shape[1:] != shape:
+                    raise ZsbrError(
+                        f"{self.reader.dataset}/{episode.episode_id}: camera {camera!r} frames are "
+                        f"{episode.images[camera].shape[1:]}, other episodes' {shape}; one image size per camera"
+                    )
+        return Chunk(episodes, self.reader.obs_keys, self.normalizer)
 
     def moments(self) -> dict[str, Moments]:
         """Per obs key, the moments over every selected step (one streamed pass)."""
         merged: dict[str, Moments] = {}
         for episode_ids in self._plan(sorted(self.num_steps)):
-            for episode in self.reader.read(episode_ids, self.num_steps):
+            for episode in self.reader.read(episode_ids, self.num_steps, images=False):
                 for key, values in episode.obs.items():
                     m = Moments.of(values)
                     merged[key] = merged[key].merge(m) if key in merged else m

@@ -1,12 +1,15 @@
-"""Read the chosen observation and action columns of chosen episodes from the steps Parquet.
+"""Read the chosen observation and action columns of chosen episodes from the steps Parquet,
+and, for image policies, the chosen cameras' frames from the frames Parquet.
 
-Filters on dataset and episode_id are pushed down to the Parquet scan, so only the row groups
-holding the selected episodes are decoded, and only the needed columns.
+Filters on dataset and episode_id (and camera) are pushed down to the Parquet scans, so only the
+row groups holding the selected episodes are decoded, and only the needed columns.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import io
 
 import numpy as np
 import pyarrow as pa
@@ -21,11 +24,13 @@ OBS_PREFIX = "obs_"
 
 @dataclass
 class EpisodeArrays:
-    """One episode's observations (obs key -> (T, d) float32) and actions (T, A) float32."""
+    """One episode's observations (obs key -> (T, d) float32), actions (T, A) float32 and images
+    (camera -> (T, H, W, 3) uint8, upright)."""
 
     episode_id: str
     obs: dict[str, np.ndarray]
     actions: np.ndarray
+    images: dict[str, np.ndarray]
 
     @property
     def num_steps(self) -> int:
@@ -44,15 +49,25 @@ def _matrix(column: pa.ChunkedArray, what: str) -> np.ndarray:
     return column.flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(len(column), width)
 
 
-class StepsReader:
-    """Steps of one dataset, restricted to the obs keys a policy uses."""
+def decode_image(data: bytes) -> np.ndarray:
+    """A stored frame (PNG or JPEG) as an (H, W, 3) uint8 array."""
+    from PIL import Image
 
-    def __init__(self, warehouse: Warehouse, dataset: str, obs_keys: tuple[str, ...]):
-        files = [str(d / "steps.parquet") for d in warehouse.source_dirs(dataset)]
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+
+
+class StepsReader:
+    """Steps of one dataset, restricted to the obs keys and cameras a policy uses."""
+
+    def __init__(self, warehouse: Warehouse, dataset: str, obs_keys: tuple[str, ...], cameras: tuple[str, ...] = ()):
+        sources = warehouse.source_dirs(dataset)
+        files = [str(d / "steps.parquet") for d in sources]
         if not files:
             raise ZsbrError(f"dataset {dataset!r} has no steps in warehouse {warehouse.root}")
         self.dataset = dataset
         self.obs_keys = tuple(obs_keys)
+        self.cameras = tuple(cameras)
+        self._frames = pads.dataset([str(d / "frames.parquet") for d in sources], format="parquet") if cameras else None
         self._parquet = pads.dataset(files, format="parquet")
         names = set(self._parquet.schema.names)
         missing = [k for k in self.obs_keys if OBS_PREFIX + k not in names]
@@ -60,12 +75,20 @@ class StepsReader:
             available = sorted(n[len(OBS_PREFIX):] for n in names if n.startswith(OBS_PREFIX))
             raise ZsbrError(f"dataset {dataset!r} has no observation(s) {missing} (its obs keys: {available})")
         self._columns = ["episode_id", "step_index", "action"] + [OBS_PREFIX + k for k in self.obs_keys]
+        if cameras:
+            stored = self._frames.to_table(columns=["camera"], filter=pads.field("dataset") == dataset)
+            available = set(pc.unique(stored.column("camera")).to_pylist())
+            unknown = [c for c in cameras if c not in available]
+            if unknown:
+                raise ZsbrError(f"dataset {dataset!r} has no frames of camera(s) {unknown} (its cameras: {sorted(available)})")
 
     def __repr__(self) -> str:
-        return f"StepsReader(dataset={self.dataset!r}, obs_keys={self.obs_keys}, files={len(self._parquet.files)})"
+        return (f"StepsReader(dataset={self.dataset!r}, obs_keys={self.obs_keys}, cameras={self.cameras}, "
+                f"files={len(self._parquet.files)})")
 
-    def read(self, episode_ids: list[str], num_steps: dict[str, int]) -> list[EpisodeArrays]:
-        """The episodes in the order given; each must have exactly num_steps[id] steps 0..n-1."""
+    def read(self, episode_ids: list[str], num_steps: dict[str, int], images: bool = True) -> list[EpisodeArrays]:
+        """The episodes in the order given; each must have exactly num_steps[id] steps 0..n-1 (and,
+        with `images`, a frame of every camera at every step)."""
         wanted = pads.field("dataset") == self.dataset
         wanted &= pads.field("episode_id").isin(list(episode_ids))
         table = self._parquet.to_table(columns=self._columns, filter=wanted)
@@ -79,6 +102,7 @@ class StepsReader:
             starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
             ends = np.r_[starts[1:], len(ids)]
             bounds = {ids[s]: (int(s), int(e)) for s, e in zip(starts, ends)}
+        frames = self._read_images(episode_ids, num_steps) if images else {}
         episodes = []
         for episode_id in episode_ids:
             start, end = bounds.get(episode_id, (0, 0))
@@ -88,7 +112,43 @@ class StepsReader:
                     f"{self.dataset}/{episode_id}: steps.parquet holds {end - start} steps, episodes says "
                     f"{expected} (steps must be 0..{expected - 1}); re-ingest the source"
                 )
-            episodes.append(
-                EpisodeArrays(episode_id, {k: v[start:end] for k, v in obs.items()}, actions[start:end])
-            )
+            episodes.append(EpisodeArrays(episode_id, {k: v[start:end] for k, v in obs.items()}, actions[start:end],
+                                          {camera: frames[camera, episode_id] for camera in self.cameras if frames}))
         return episodes
+
+    def check_frames(self, num_steps: dict[str, int]) -> None:
+        """Refuse, before any training, episodes lacking a frame of a camera at some step (reads no image)."""
+        self._frame_rows(list(num_steps), num_steps, columns=[])
+
+    def _frame_rows(self, episode_ids: list[str], num_steps: dict[str, int], columns: list[str]):
+        """The frames table of these episodes sorted by (camera, episode, step), and (camera, episode_id)
+        -> its rows, one per step, checked."""
+        wanted = (pads.field("dataset") == self.dataset) & pads.field("episode_id").isin(list(episode_ids))
+        wanted &= pads.field("camera").isin(list(self.cameras))
+        table = self._frames.to_table(columns=["episode_id", "step_index", "camera", *columns], filter=wanted)
+        table = table.sort_by([("camera", "ascending"), ("episode_id", "ascending"), ("step_index", "ascending")])
+        cameras = table.column("camera").to_numpy(zero_copy_only=False)
+        ids = table.column("episode_id").to_numpy(zero_copy_only=False)
+        step_index = table.column("step_index").to_numpy()
+        rows: dict[tuple[str, str], list[int]] = {}
+        for i, key in enumerate(zip(cameras, ids)):
+            rows.setdefault(key, []).append(i)
+        for camera in self.cameras:
+            for episode_id in episode_ids:
+                picked = rows.setdefault((camera, episode_id), [])
+                expected = num_steps[episode_id]
+                if len(picked) != expected or not np.array_equal(step_index[picked], np.arange(expected)):
+                    raise ZsbrError(
+                        f"{self.dataset}/{episode_id}: camera {camera!r} has frames for {len(picked)} of its "
+                        f"{expected} steps; an image policy needs one every step (ingest obs/{camera}_image: "
+                        "zsbr generate --camera-obs, or zsbr render --frames all)"
+                    )
+        return table, rows
+
+    def _read_images(self, episode_ids: list[str], num_steps: dict[str, int]) -> dict[tuple[str, str], np.ndarray]:
+        """(camera, episode_id) -> the episode's frames of that camera, one per step, in step order."""
+        if not self.cameras:
+            return {}
+        table, rows = self._frame_rows(episode_ids, num_steps, columns=["image"])
+        blobs = table.column("image").to_pylist()
+        return {key: np.stack([decode_image(blobs[i]) for i in picked]) for key, picked in rows.items()}

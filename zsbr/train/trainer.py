@@ -59,7 +59,7 @@ def _estimated_steps(config: TrainConfig, batches_per_epoch: int) -> int:
 
 
 def _dataset(warehouse: Warehouse, config: TrainConfig, selection: Selection) -> SequenceDataset:
-    reader = StepsReader(warehouse, config.dataset, config.data.obs_keys)
+    reader = StepsReader(warehouse, config.dataset, config.data.obs_keys, config.data.cameras)
     return SequenceDataset(
         reader, selection.num_steps, config.data.seq_length, config.optim.batch_size, config.data.max_resident_steps
     )
@@ -87,7 +87,7 @@ def train(warehouse: Warehouse, config: TrainConfig, out: Path, progress: bool =
         data.fit_normalizer()
     _set_threads(config)
     torch.manual_seed(config.run.seed)
-    policy = BCRNNGMM(data.obs_dims, data.action_dim, config.policy).to(torch.device(config.run.device))
+    policy = BCRNNGMM(data.obs_dims, data.action_dim, config.policy, data.image_shapes).to(torch.device(config.run.device))
     state = Progress(rng_state=np.random.default_rng(config.run.seed).bit_generator.state)
     return _loop(out, config, selection, data, policy, _optimizer(policy, config), state, started, progress)
 
@@ -169,7 +169,8 @@ def _loop(out: Path, config: TrainConfig, selection: Selection, data: SequenceDa
             obs = torch.from_numpy(batch.obs).to(device)
             actions = torch.from_numpy(batch.actions).to(device)
             mask = None if config.data.loss_on_padding else torch.from_numpy(batch.mask).to(device)
-            loss = policy.loss(obs, actions, mask)
+            images = {camera: torch.from_numpy(v).to(device) for camera, v in batch.images.items()}
+            loss = policy.loss(obs, actions, mask, images)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if config.optim.max_grad_norm:
