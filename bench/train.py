@@ -1,11 +1,13 @@
 """Benchmark BC-RNN-GMM training and rollouts on this machine at the default config.
 
-    .venv/bin/python bench/train.py [--steps 30] [--threads N] [--rollout-steps 200]
+    .venv/bin/python bench/train.py [--steps 30] [--threads N] [--rollout-steps 200] [--image-steps 3]
 
 Training: the shipped config (2x400 LSTM, 5-mode GMM, batch 100 x 10 steps) on a synthetic
 robomimic-format dataset (NutAssembly's low-dim widths: 23 obs dims, 7 action dims) ingested into
 a temporary warehouse, so batches come from the real Parquet reader and sequence sampler.
-Rollouts: the same policy acting in robosuite NutAssemblySquare (no cameras), one process.
+Image training (--image-steps > 0): jobs/train/bc_rnn_gmm_image.toml (LSTM 1000, agentview 84x84
+through the conv encoder, proprioception) on the same dataset with per-step PNG frames.
+Rollouts: the low-dim policy acting in robosuite NutAssemblySquare (no cameras), one process.
 Peak memory is the process's maximum resident set size after each phase.
 """
 
@@ -28,7 +30,7 @@ import torch  # noqa: E402
 
 from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
 from zsbr.ingest import IngestConfig, ingest_source  # noqa: E402
-from zsbr.train.config import build_config  # noqa: E402
+from zsbr.train.config import DEFAULT_CONFIG_PATH, build_config  # noqa: E402
 from zsbr.train.policy import BCRNNGMM  # noqa: E402
 from zsbr.train.selection import select  # noqa: E402
 from zsbr.train.sequences import SequenceDataset  # noqa: E402
@@ -40,25 +42,34 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def bench_training(root: Path, steps: int, warmup: int, episodes: int, length: int) -> dict:
+IMAGE_CONFIG = DEFAULT_CONFIG_PATH.parent / "bc_rnn_gmm_image.toml"
+
+
+def bench_training(root: Path, steps: int, warmup: int, episodes: int, length: int, config_path: Path) -> dict:
+    config = build_config("bench", "all", config_path=config_path, steps=steps)
     warehouse = Warehouse(root / "warehouse")
-    path = write_robomimic_hdf5(root / "bench.hdf5", lengths=[length] * episodes, cameras=(), state_dim=10)
+    path = write_robomimic_hdf5(root / "bench.hdf5", lengths=[length] * episodes, cameras=config.data.cameras,
+                                state_dim=10)
     ingest_source(warehouse, IngestConfig(format="robomimic", path=str(path), dataset="bench"), progress=False)
-    config = build_config("bench", "all", steps=steps)
     selection = select(warehouse, "bench", "all")
-    reader = StepsReader(warehouse, "bench", config.data.obs_keys)
+    reader = StepsReader(warehouse, "bench", config.data.obs_keys, config.data.cameras)
     started = time.perf_counter()
     data = SequenceDataset(reader, selection.num_steps, config.data.seq_length, config.optim.batch_size,
                            config.data.max_resident_steps)
-    batches = list(data.epoch(np.random.default_rng(0)))
+    batches, count = [], 0
+    for batch in data.epoch(np.random.default_rng(0)):  # a whole epoch timed; only the batches used kept
+        count += 1
+        if len(batches) < warmup + steps:
+            batches.append(batch)
     data_s = time.perf_counter() - started
-    policy = BCRNNGMM(data.obs_dims, data.action_dim, config.policy)
+    policy = BCRNNGMM(data.obs_dims, data.action_dim, config.policy, data.image_shapes)
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.optim.lr)
     timed = 0.0
     for i in range(warmup + steps):
         batch = batches[i % len(batches)]
         t = time.perf_counter()
-        loss = policy.loss(torch.from_numpy(batch.obs), torch.from_numpy(batch.actions))
+        images = {camera: torch.from_numpy(v) for camera, v in batch.images.items()}
+        loss = policy.loss(torch.from_numpy(batch.obs), torch.from_numpy(batch.actions), images=images)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -66,9 +77,10 @@ def bench_training(root: Path, steps: int, warmup: int, episodes: int, length: i
             timed += time.perf_counter() - t
     batch_size = config.optim.batch_size
     return {
+        "config": config_path.name,
         "dataset_steps": data.num_samples,
         "first_epoch_read_and_batch_s": round(data_s, 3),
-        "sampler_batches_per_s": round(len(batches) / data_s, 1),
+        "sampler_batches_per_s": round(count / data_s, 1),
         "grad_steps": steps,
         "grad_steps_per_s": round(steps / timed, 3),
         "samples_per_s": round(steps * batch_size / timed, 1),
@@ -113,15 +125,21 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--episode-length", type=int, default=150)
     parser.add_argument("--rollout-steps", type=int, default=200)
+    parser.add_argument("--image-steps", type=int, default=3, help="timed gradient steps of the image config (0: skip)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
-        train, policy, config = bench_training(Path(tmp), args.steps, args.warmup, args.episodes, args.episode_length)
+        train, policy, config = bench_training(Path(tmp), args.steps, args.warmup, args.episodes, args.episode_length,
+                                               DEFAULT_CONFIG_PATH)
     rollout = bench_rollout(policy, config, args.rollout_steps)
-    print(json.dumps({"torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "train": train,
-                      "rollout": rollout}, indent=2))
+    report = {"torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "train": train, "rollout": rollout}
+    if args.image_steps:
+        with tempfile.TemporaryDirectory() as tmp:
+            report["train_image"] = bench_training(Path(tmp), args.image_steps, 1, args.episodes, args.episode_length,
+                                                   IMAGE_CONFIG)[0]
+    print(json.dumps(report, indent=2))
     return 0
 
 
