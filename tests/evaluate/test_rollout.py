@@ -54,3 +54,18 @@ def test_evaluate_and_compare_commands(lift_run, capsys):
     assert main(["evaluate", str(lift_run), "--trials", "0"]) == 2
     assert main(["evaluate", str(lift_run), "--env-name", "NutAssemblySquare"]) == 2
     assert "0 env_meta values match (envs of its episodes: ['Lift'])" in capsys.readouterr().err
+
+
+def test_compare_says_when_the_evaluation_is_of_an_earlier_checkpoint(lift_run, tmp_path, capsys):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(lift_run, run)
+    evaluate(EvalJobConfig(run=str(run), trials=1, seed=0, horizon=2), progress=False)
+    assert main(["compare", str(run)]) == 0
+    assert " at step " not in capsys.readouterr().out
+    assert main(["train", "--warehouse", str(lift_run.parent / "warehouse"), "--resume", str(run), "--steps", "6"]) == 0
+    capsys.readouterr()
+    assert main(["compare", str(run)]) == 0
+    row = capsys.readouterr().out.splitlines()[2]
+    assert " 6 " in row and "1 (h=2, seed 0) at step 4" in row

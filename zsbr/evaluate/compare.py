@@ -37,6 +37,8 @@ def compare_row(run: Path, eval_name: str | None = None) -> dict:
         s = report["summary"]
         row["success rate [95% CI]"] = f"{s['success_rate']:.1%} [{s['ci95_low']:.1%}, {s['ci95_high']:.1%}]"
         row["trials"] = f"{s['trials']} (h={s['horizon']}, seed {report['config']['seed']})"
+        if s["checkpoint_step"] != summary["steps"]:  # an earlier checkpoint, or a run resumed since
+            row["trials"] += f" at step {s['checkpoint_step']}"
     return row
 
 
