@@ -71,3 +71,36 @@ def test_steps_reader_returns_exactly_the_chosen_episodes(ingested):
         assert np.array_equal(episode.obs["object"], np.array([r["obs_object"] for r in rows], np.float32))
     with pytest.raises(ZsbrError, match="no observation"):
         StepsReader(ingested, DATASET, ("robot0_joint_pos",))
+
+
+def test_a_selection_retrieved_by_tiny_models_is_labelled_so_in_the_run_and_in_compare(warehouse, tmp_path, tiny_models,
+                                                                                          capsys):
+    from tests.fixtures.robomimic import write_robomimic_hdf5
+    from zsbr.cli import main
+    from zsbr.ingest import IngestConfig, ingest_source
+
+    path = write_robomimic_hdf5(tmp_path / "ret.hdf5", lengths=LENGTHS, image_size=32)
+    ingest_source(warehouse, IngestConfig(format="robomimic", path=str(path), dataset="ret"), progress=False)
+    models = ["--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"]]
+    flag = ["--warehouse", str(warehouse.root)]
+    assert main(["embed", "--dataset", "ret", *models, *flag]) == 0
+    assert main(["retrieve", "nut_assembly", "--dataset", "ret", *models, *flag]) == 0
+    capsys.readouterr()
+
+    selection = select(warehouse, "ret", "retrieved", "nut_assembly")
+    con = db.connect(warehouse)
+    decided = dict(con.execute("SELECT episode_id, retrieved FROM retrievals WHERE dataset = 'ret'").fetchall())
+    keys = con.execute("SELECT model_key FROM models WHERE is_tiny_random ORDER BY kind").fetchall()
+    con.close()
+    assert selection.episode_ids == sorted(e for e, r in decided.items() if r)
+    assert selection.retrieval["is_tiny_random"] is True
+    assert {selection.retrieval["clip_key"], selection.retrieval["detector_key"]} == {k for (k,) in keys}
+    assert "TINY RANDOM-WEIGHT" in str(selection)
+
+    run = tmp_path / "run"
+    assert main(["train", "--dataset", "ret", "--selection", "retrieved", "--task", "nut_assembly", "--out", str(run),
+                 "--steps", "1", *flag]) == 0
+    assert "WARNING: retrieved with TINY RANDOM-WEIGHT models" in capsys.readouterr().err
+    assert main(["compare", str(run)]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert " TINY " in table[2] and table[-1].startswith("TINY: retrieved with TINY RANDOM-WEIGHT models")

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from zsbr.errors import ZsbrError
 from zsbr.train import run_dir
+from zsbr.train.selection import TINY_WARNING
 
 COLUMNS = ("run", "selection", "episodes", "retrieval acc", "train steps", "success rate [95% CI]", "trials")
 
@@ -28,7 +29,8 @@ def compare_row(run: Path, eval_name: str | None = None) -> dict:
         "run": str(run),
         "selection": selection["selection"] + (f" ({selection['task']})" if selection.get("task") else ""),
         "episodes": f"{selection['count_episodes']}/{selection['count_dataset_episodes']}",
-        "retrieval acc": f"{retrieval['accuracy']:.1%}" if retrieval.get("accuracy") is not None else "-",
+        "retrieval acc": (f"{retrieval['accuracy']:.1%}" if retrieval.get("accuracy") is not None else "-")
+        + (" TINY" if retrieval.get("is_tiny_random") else ""),
         "train steps": str(summary["steps"]),
         "success rate [95% CI]": "not evaluated",
         "trials": "-",
@@ -52,4 +54,8 @@ def format_table(rows: list[dict]) -> str:
 def compare(runs: list[Path], eval_name: str | None = None) -> str:
     if not runs:
         raise ZsbrError("compare: name at least one run directory")
-    return format_table([compare_row(Path(r), eval_name) for r in runs])
+    rows = [compare_row(Path(r), eval_name) for r in runs]
+    table = format_table(rows)
+    if any(r["retrieval acc"].endswith(" TINY") for r in rows):
+        table += f"\nTINY: {TINY_WARNING}"
+    return table

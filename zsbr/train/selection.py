@@ -16,9 +16,12 @@ from zsbr.errors import ZsbrError
 from zsbr.warehouse import Warehouse
 
 RETRIEVED_SQL = """
-SELECT episode_id, retrieved
-FROM retrievals
-WHERE task = $task AND dataset = $dataset
+SELECT r.episode_id, r.retrieved, r.detector_key, r.clip_key,
+       coalesce(d.is_tiny_random, false) OR coalesce(c.is_tiny_random, false) AS is_tiny_random
+FROM retrievals AS r
+LEFT JOIN models AS d ON d.model_key = r.detector_key
+LEFT JOIN models AS c ON c.model_key = r.clip_key
+WHERE r.task = $task AND r.dataset = $dataset
 """
 
 
@@ -32,7 +35,8 @@ class Selection:
     env_metas: list[str] = field(default_factory=list)  # distinct env_meta JSON of the selected episodes, most common first
     dataset_episodes: int = 0
     labelled_successes: int = 0  # among the selected episodes
-    retrieval: dict | None = None  # accuracy, precision, recall against success_label where labelled
+    # accuracy, precision, recall against success_label where labelled; the models that decided
+    retrieval: dict | None = None
 
     @property
     def total_steps(self) -> int:
@@ -59,6 +63,8 @@ class Selection:
         )
         if self.retrieval and self.retrieval["accuracy"] is not None:
             text += f", retrieval accuracy {self.retrieval['accuracy']:.1%} on {self.retrieval['count_labelled']} labelled"
+        if self.retrieval and self.retrieval["is_tiny_random"]:
+            text += f" ({TINY_WARNING})"
         return text
 
 
@@ -75,7 +81,11 @@ def dataset_episodes(warehouse: Warehouse, dataset: str) -> list[dict]:
     return table.to_pylist()
 
 
-def retrieval_decisions(warehouse: Warehouse, task: str, dataset: str) -> dict[str, bool]:
+TINY_WARNING = "retrieved with TINY RANDOM-WEIGHT models: the selection is meaningless"
+
+
+def retrieval_decisions(warehouse: Warehouse, task: str, dataset: str) -> tuple[dict[str, bool], dict]:
+    """episode_id -> retrieved, and the models that decided (detector_key, clip_key, is_tiny_random)."""
     if not warehouse.db_path.exists():
         raise ZsbrError(f"{warehouse.db_path} does not exist: run the retrieval for task {task!r} first")
     try:
@@ -90,7 +100,12 @@ def retrieval_decisions(warehouse: Warehouse, task: str, dataset: str) -> dict[s
         con.close()
     if not rows:
         raise ZsbrError(f"no retrievals for task {task!r} on dataset {dataset!r}: run the retrieval first")
-    return dict(rows)
+    models = {row[2:] for row in rows}
+    if len(models) != 1:
+        raise ZsbrError(f"retrievals for task {task!r} on dataset {dataset!r} mix {len(models)} model pairs: "
+                        "rerun the retrieval")
+    detector_key, clip_key, tiny = models.pop()
+    return {row[0]: row[1] for row in rows}, {"detector_key": detector_key, "clip_key": clip_key, "is_tiny_random": tiny}
 
 
 def select(warehouse: Warehouse, dataset: str, selection: str, task: str | None = None) -> Selection:
@@ -104,7 +119,7 @@ def select(warehouse: Warehouse, dataset: str, selection: str, task: str | None 
             raise ZsbrError(f"dataset {dataset!r} has no success labels: --selection success_only needs them")
         chosen = [e for e, row in episodes.items() if row["success_label"]]
     elif selection == "retrieved":
-        decisions = retrieval_decisions(warehouse, task, dataset)
+        decisions, models = retrieval_decisions(warehouse, task, dataset)
         unknown = sorted(set(decisions) - set(episodes))
         if unknown:
             raise ZsbrError(
@@ -112,7 +127,7 @@ def select(warehouse: Warehouse, dataset: str, selection: str, task: str | None 
                 f"(e.g. {unknown[0]!r}): the retrieval is stale, rerun it"
             )
         chosen = [e for e, retrieved in decisions.items() if retrieved]
-        retrieval = retrieval_quality(decisions, episodes)
+        retrieval = {**retrieval_quality(decisions, episodes), **models}
     else:
         raise ZsbrError(f"unknown selection {selection!r}")
     if not chosen:

@@ -13,6 +13,7 @@ that was never interrupted.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +26,7 @@ from zsbr.errors import ZsbrError
 from zsbr.train import checkpoint, run_dir
 from zsbr.train.config import TrainConfig, with_bounds
 from zsbr.train.policy import BCRNNGMM
-from zsbr.train.selection import Selection, select
+from zsbr.train.selection import TINY_WARNING, Selection, select
 from zsbr.train.sequences import SequenceDataset
 from zsbr.train.steps import StepsReader
 from zsbr.warehouse import Warehouse
@@ -58,6 +59,13 @@ def _estimated_steps(config: TrainConfig, batches_per_epoch: int) -> int:
     return min(b for b in (config.run.steps, config.run.epochs * batches_per_epoch) if b > 0)
 
 
+def _select(warehouse: Warehouse, config: TrainConfig) -> Selection:
+    selection = select(warehouse, config.dataset, config.selection, config.task)
+    if selection.retrieval and selection.retrieval["is_tiny_random"]:
+        print(f"WARNING: {TINY_WARNING}", file=sys.stderr, flush=True)
+    return selection
+
+
 def _dataset(warehouse: Warehouse, config: TrainConfig, selection: Selection) -> SequenceDataset:
     reader = StepsReader(warehouse, config.dataset, config.data.obs_keys, config.data.cameras)
     return SequenceDataset(
@@ -78,7 +86,7 @@ def train(warehouse: Warehouse, config: TrainConfig, out: Path, progress: bool =
     """Run one training run into `out` (which must be new or empty); returns the summary."""
     out = Path(out)
     started = time.perf_counter()
-    selection = select(warehouse, config.dataset, config.selection, config.task)
+    selection = _select(warehouse, config)
     data = _dataset(warehouse, config, selection)
     _prepare_out(out)
     config.save(out / run_dir.CONFIG_FILE)
@@ -107,7 +115,7 @@ def resume(warehouse: Warehouse, out: Path, steps: int | None = None, epochs: in
         raise ZsbrError(f"--resume {out}: {last} was written by a zsbr that did not save the sampler state; "
                         "it can be evaluated but not resumed")
     config = with_bounds(ckpt.config, steps, epochs)
-    selection = select(warehouse, config.dataset, config.selection, config.task)
+    selection = _select(warehouse, config)
     started_with = run_dir.read_json(out, run_dir.SELECTION_FILE)["episode_ids"]
     if selection.episode_ids != started_with:
         raise ZsbrError(
