@@ -3,6 +3,7 @@
     generate (scripted robosuite episodes, last frames rendered at 256 px)
     -> ingest (jobs/ingest.toml) -> embed (jobs/embed.toml) -> retrieve the catalog tasks
     -> report (reports/<task>.html)
+    -> train BC-RNN-GMM briefly on can_pick's retrieved episodes -> evaluate it in robosuite
 
 Each catalog task (can_pick, nut_assembly, office: the paper's Table 1) is retrieved on the
 dataset of the same name. Every step is idempotent: a rerun regenerates nothing that exists,
@@ -27,6 +28,9 @@ from zsbr.warehouse import Warehouse
 
 ROOT = Path(__file__).resolve().parent.parent
 TASKS = ("can_pick", "nut_assembly", "office")
+TRAIN_TASK = "can_pick"
+TRAIN_STEPS = 200  # a smoke run: the README's experiment trains 3000 steps and evaluates 100 trials
+EVAL_TRIALS = 3
 TINY_WARNING = (
     "NOTE: these scores come from TINY RANDOM-WEIGHT models (no model hub is reachable here): they\n"
     "      are meaningless and only show the pipeline working. With the hub (or local copies of\n"
@@ -50,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=20, help="per task")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--warehouse", default=None)
+    parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "demo")
     args = parser.parse_args(argv)
     warehouse_flag = ["--warehouse", args.warehouse] if args.warehouse else []
     try:
@@ -82,6 +87,10 @@ def main(argv: list[str] | None = None) -> int:
             out = args.reports / f"{task}.html"
             check(zsbr(["report", task, "--dataset", task, "--out", str(out), *warehouse_flag]), f"report {task}")
 
+        step(f"train + evaluate: BC-RNN-GMM on the {TRAIN_TASK} episodes retrieved ({TRAIN_STEPS} steps, "
+             f"{EVAL_TRIALS} rollouts: a smoke run, not the README's experiment)")
+        train_and_evaluate(args.runs / f"{TRAIN_TASK}_retrieved", warehouse_flag)
+
         step("summary: task_retrieval_metrics")
         con = db.connect(warehouse)
         con.sql(
@@ -102,6 +111,22 @@ def main(argv: list[str] | None = None) -> int:
     if tiny:
         print("\n" + TINY_WARNING)
     return 0
+
+
+def train_and_evaluate(run: Path, warehouse_flag: list[str]) -> None:
+    """Train (or resume, or skip when finished) the demo run, evaluate it unless done, compare."""
+    summary = run / "summary.json"
+    if summary.is_file():
+        print(f"{run}: already trained (delete it to retrain)")
+    elif (run / "config.json").is_file():
+        check(zsbr(["train", "--resume", str(run), *warehouse_flag]), "train --resume")
+    else:
+        check(zsbr(["train", "--dataset", TRAIN_TASK, "--selection", "retrieved", "--task", TRAIN_TASK,
+                    "--out", str(run), "--config", str(ROOT / "jobs" / "train" / "bc_rnn_gmm_short.toml"),
+                    "--steps", str(TRAIN_STEPS), *warehouse_flag]), "train")
+    if not list((run / "eval").glob(f"seed0_trials{EVAL_TRIALS}_*.json")):
+        check(zsbr(["evaluate", str(run), "--trials", str(EVAL_TRIALS), "--seed", "0", *warehouse_flag]), "evaluate")
+    check(zsbr(["compare", str(run)]), "compare")
 
 
 if __name__ == "__main__":
