@@ -146,7 +146,9 @@ class TrainConfig:
         return asdict(self)
 
     def save(self, path: Path) -> None:
-        path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        tmp = path.with_name(path.name + ".tmp")  # a reader never sees half a file
+        tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        tmp.replace(path)
 
     @classmethod
     def from_dict(cls, spec: dict, source: str = "config") -> "TrainConfig":

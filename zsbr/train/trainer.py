@@ -120,7 +120,7 @@ def resume(warehouse: Warehouse, out: Path, steps: int | None = None, epochs: in
     if selection.episode_ids != started_with:
         raise ZsbrError(
             f"--resume {out}: the {config.selection} selection of {config.dataset!r} is now "
-            f"{len(selection.episode_ids)} episodes, the run started on {len(started_with)} different ones; "
+            f"{len(selection.episode_ids)} episodes, not the {len(started_with)} the run started on; "
             "start a new run"
         )
     data = _dataset(warehouse, config, selection)
