@@ -92,21 +92,22 @@ def bench_training(root: Path, steps: int, warmup: int, episodes: int, length: i
 
 def bench_rollout(policy: BCRNNGMM, config, steps: int) -> dict:
     from zsbr.evaluate.agent import Agent
-    from zsbr.evaluate.env import make_env, observation
+    from zsbr.evaluate.env import make_env
+    from zsbr.evaluate.rollout import policy_observation
     from zsbr.sim.envs import env_args, sim_task
     from zsbr.train.checkpoint import Checkpoint
     from zsbr.train.normalize import ObsNormalizer
 
     env = make_env(env_args(sim_task("nut_assembly")))
     agent = Agent(Checkpoint(config, policy.eval(), ObsNormalizer(), {"step": 0}, {}))
-    raw = env.reset()
+    env.reset()
     policy_s = 0.0
     started = time.perf_counter()
     for _ in range(steps):
         t = time.perf_counter()
-        action = agent.act(observation(raw, agent.obs_keys))
+        action = agent.act(policy_observation(env, agent.obs_keys, agent.image_shapes))
         policy_s += time.perf_counter() - t
-        raw, _, _, _ = env.step(action)
+        env.step(action)
     total = time.perf_counter() - started
     env.close()
     return {

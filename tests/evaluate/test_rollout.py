@@ -69,3 +69,21 @@ def test_compare_says_when_the_evaluation_is_of_an_earlier_checkpoint(lift_run, 
     assert main(["compare", str(run)]) == 0
     row = capsys.readouterr().out.splitlines()[2]
     assert " 6 " in row and "1 (h=2, seed 0) at step 4" in row
+
+
+def test_the_policy_sees_the_current_state_not_robosuites_lagged_step_observation():
+    from zsbr.evaluate.rollout import policy_observation
+
+    env = make_env(lift_env_args())
+    reseed(env, 0)
+    env.reset()
+    site = env.robots[0].eef_site_id["right"]
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        raw, _, _, _ = env.step(rng.uniform(-1, 1, env.action_dim))
+        obs = policy_observation(env, OBS_KEYS, {})
+        env.sim.forward()
+        now = env.sim.data.site_xpos[site]
+        np.testing.assert_allclose(obs["robot0_eef_pos"], now, atol=1e-7)
+        assert np.abs(raw["robot0_eef_pos"] - now).max() > 1e-6  # one physics substep behind
+    env.close()

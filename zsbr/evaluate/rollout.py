@@ -18,7 +18,7 @@ from zsbr.errors import ZsbrError
 from zsbr.evaluate.agent import Agent
 from zsbr.evaluate.env import make_env, observation, parse_env_meta
 from zsbr.evaluate.stats import wilson_interval
-from zsbr.sim.episode import IMAGE_SUFFIX, reseed
+from zsbr.sim.episode import IMAGE_SUFFIX, observe, reseed
 from zsbr.sim.render import camera_image
 from zsbr.train import checkpoint, run_dir
 
@@ -73,17 +73,24 @@ def trial_seed(seed: int, trial: int) -> int:
     return int(np.random.SeedSequence([seed, trial]).generate_state(1)[0])
 
 
+def policy_observation(env, obs_keys: tuple[str, ...], image_shapes: dict[str, tuple]) -> dict[str, np.ndarray]:
+    """What the policy sees, as the datasets hold it: recomputed from the current state
+    (zsbr.sim.episode.observe), not robosuite's step observations, which lag the state by one
+    physics substep; plus each camera's upright frame at the trained size."""
+    obs = observation(observe(env, (), 0), obs_keys)
+    for camera, shape in image_shapes.items():
+        obs[camera + IMAGE_SUFFIX] = camera_image(env, camera, shape[0])
+    return obs
+
+
 def rollout(env, agent: Agent, seed: int, horizon: int, frames: list | None = None) -> dict:
     """One episode; stops at the first successful step or at the horizon."""
     reseed(env, seed)
-    raw = env.reset()
+    env.reset()
     agent.reset(seed)
     total_reward, success, steps = 0.0, False, 0
     for steps in range(1, horizon + 1):
-        obs = observation(raw, agent.obs_keys)
-        for camera, shape in agent.image_shapes.items():
-            obs[camera + IMAGE_SUFFIX] = camera_image(env, camera, shape[0])
-        raw, reward, _, _ = env.step(agent.act(obs))
+        _, reward, _, _ = env.step(agent.act(policy_observation(env, agent.obs_keys, agent.image_shapes)))
         total_reward += float(reward)
         if frames is not None:
             frames.append(env.sim.render(camera_name=VIDEO_CAMERA, width=VIDEO_SIZE, height=VIDEO_SIZE)[::-1])
