@@ -218,6 +218,8 @@ def report(results: list[dict], naive_per_frame: float, naive_source: str) -> st
         ("end to end / floor (goal <= 3)", lambda r: f"{r['end_to_end_over_floor']:.1f}"),
         ("SQL + write / floor", lambda r: f"{r['sql_and_write_over_floor']:.1f}"),
         ("end to end per 1k frames (ms)", lambda r: f"{1000 * r['best']['end_to_end_seconds'] / r['frames'] * 1000:.1f}"),
+        # A lower bound of the SQL views: they compute at least these inner products.
+        ("box inner products alone, DuckDB (s)", lambda r: f"{r['box_inner_products_seconds']['duckdb']:.3f}"),
         ("box inner products: DuckDB / numpy", lambda r: f"{r['box_inner_products_seconds']['duckdb'] / r['box_inner_products_seconds']['numpy']:.1f}"),
         ("peak memory added (MB)", lambda r: f"{r['peak_added_mb']:.0f}"),
         ("decisions equal to the floor's", lambda r: f"{r['decisions_agreeing_with_floor']:.4f}"),
@@ -245,6 +247,7 @@ def main(argv: list[str] | None = None) -> int:
         write_random_models(models, "base", families=("owlvit", "clip"))
     detector, clip = load_detector(str(models / "owlvit")), load_clip(str(models / "clip"))
     naive_per_frame, naive_source = naive_seconds_per_frame()
+    load_at_start = os.getloadavg()
     results = []
     for n in (int(x) for x in args.frames.split(",")):
         results.append(bench_size(n, detector, clip, args.repeat))
@@ -252,10 +255,12 @@ def main(argv: list[str] | None = None) -> int:
     text = report(results, naive_per_frame, naive_source)
     load = os.getloadavg()
     print("\nSPEED ONLY: random-weight text encoders and synthetic vectors; no score means anything.")
-    print(f"{os.cpu_count()} cores, load average {load[0]:.1f} (other jobs slow every figure alike)")
+    print(f"{os.cpu_count()} cores, load average {load_at_start[0]:.1f} at start, {load[0]:.1f} at end "
+          "(other jobs slow every figure alike)")
     print(text)
     OUT.mkdir(parents=True, exist_ok=True)
     meta = {"machine": platform.platform(), "cpus": os.cpu_count(), "load_average": load,
+            "load_average_at_start": load_at_start,
             "naive_seconds_per_frame": naive_per_frame, "naive_source": naive_source}
     (OUT / "retrieve.json").write_text(json.dumps({"meta": meta, "results": results}, indent=2))
     return 0

@@ -29,6 +29,8 @@ candidates AS (
     -- A cross product filtered by "each key starts with the other" (= equal keys) instead of a
     -- hash join: the join would copy the query vector into every row; the cross product keeps
     -- it one constant vector per task, and list_inner_product runs 1.5x faster (bench/retrieve.py).
+    -- Measured no faster over 800k boxes: FLOAT[512] columns with array_inner_product (1.07 s vs
+    -- 0.90 s), a FLOAT[512] cast in a view (1.83 s vs 1.15 s), uncompressed storage, 1 thread.
     FROM boxes
     CROSS JOIN queries
     JOIN task_settings ON task_settings.task = queries.task
