@@ -30,6 +30,7 @@ sys.path.insert(0, str(ROOT))  # tests.fixtures builds the frames in the real ro
 
 import torch  # noqa: E402
 
+from bench.columns import format_columns  # noqa: E402
 from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
 from zsbr import db  # noqa: E402
 from zsbr.embed import EmbedConfig, fill_missing_crops, run_embed  # noqa: E402
@@ -192,11 +193,8 @@ def report(results: list[dict]) -> str:
         ("cache payload per frame (KB)", lambda r: f"{r['cache_payload_bytes_per_frame_total'] / 1024:.1f}"),
         ("DuckDB file growth per frame (KB, block-granular)", lambda r: f"{r['duckdb_growth_bytes_per_frame'] / 1024:.1f}"),
     ]
-    width = max(len(label) for label, _ in rows)
-    lines = [f"{'':{width}}  " + "  ".join(f"{r['dtype']:>10}" for r in results)]
-    lines.append(f"{'frames':{width}}  " + "  ".join(f"{r['frames']:>10}" for r in results))
-    lines += [f"{label:{width}}  " + "  ".join(f"{cell(r):>10}" for r in results) for label, cell in rows]
-    return "\n".join(lines)
+    header = [("", lambda r: r["dtype"]), ("frames", lambda r: r["frames"])]
+    return "\n".join(format_columns(header + rows, results))
 
 
 def main(argv: list[str] | None = None) -> int:

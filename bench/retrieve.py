@@ -31,6 +31,7 @@ import pyarrow as pa
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.columns import format_columns  # noqa: E402
 from zsbr import db  # noqa: E402
 from zsbr.retrieve.retrieve import RetrieveConfig, retrieve  # noqa: E402
 from zsbr.db import insert, transaction  # noqa: E402
@@ -225,9 +226,7 @@ def report(results: list[dict], naive_per_frame: float, naive_source: str) -> st
         ("decisions equal to the floor's", lambda r: f"{r['decisions_agreeing_with_floor']:.4f}"),
         ("naive path, estimated (s)", lambda r: f"{naive_per_frame * r['frames']:.0f}"),
     ]
-    width = max(len(label) for label, _ in rows)
-    lines = [f"{'frames':{width}}  " + "  ".join(f"{r['frames']:>10,}" for r in results)]
-    lines += [f"{label:{width}}  " + "  ".join(f"{cell(r):>10}" for r in results) for label, cell in rows]
+    lines = format_columns([("frames", lambda r: f"{r['frames']:,}"), *rows], results)
     lines.append(f"naive per frame: {naive_per_frame:.2f} s from {naive_source}")
     return "\n".join(lines)
 
