@@ -99,7 +99,7 @@ def naive_seconds(detector, clip, images) -> float:
     return time.perf_counter() - began
 
 
-def per_task_seconds(con, detector, clip, dataset: str, detector_path: str, clip_path: str, dtype: str) -> dict:
+def per_task_seconds(con, warehouse, detector, clip, dataset: str, detector_path: str, clip_path: str, dtype: str) -> dict:
     """A further task through zsbr: embed its prompts, fill the crops it lacks, retrieve in SQL."""
     from zsbr.retrieve.prompts import embed_task_prompts
     from zsbr.retrieve.retrieve import RetrieveConfig, retrieve
@@ -117,7 +117,7 @@ def per_task_seconds(con, detector, clip, dataset: str, detector_path: str, clip
         "SELECT * FROM task_missing_crops WHERE task = $t AND detector_key = $d AND clip_key = $c",
         params=dict(t=name, d=detector.model_key, c=clip.model_key),
     ).to_arrow_table()
-    filled = fill_missing_crops(con, missing, clips={clip.model_key: clip}, progress=False)
+    filled = fill_missing_crops(warehouse, missing, clips={clip.model_key: clip}, progress=False)
     after_fill = time.perf_counter()
     summary = retrieve(con, task, RetrieveConfig(task=name, dataset=dataset, dtype=dtype), detector, clip)
     ended = time.perf_counter()
@@ -157,7 +157,7 @@ def bench_dtype(warehouse: Warehouse, dataset: str, detector_path: str, clip_pat
         ).fetchall()
         floor = floor_seconds(detector, clip, images, [b for (b,) in boxes])
         naive = naive_seconds(detector, clip, images)
-        task = per_task_seconds(con, detector, clip, dataset, detector_path, clip_path, dtype)
+        task = per_task_seconds(con, warehouse, detector, clip, dataset, detector_path, clip_path, dtype)
         payload = cache_bytes(con, detector.model_key, clip.model_key)
     finally:
         con.close()
@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
             # Same seed: a smaller file holds the first n episodes of the larger one, frame for frame.
             source = write_robomimic_hdf5(Path(tmp) / f"{dtype}.hdf5", lengths=[2] * n, image_size=84)
             ingest_source(warehouse, IngestConfig("robomimic", str(source), f"bench_{dtype}"), progress=False)
-            db.connect(warehouse).close()
+            db.refresh_views(warehouse)
             results.append(bench_dtype(warehouse, f"bench_{dtype}", detector_path, clip_path, dtype, n))
     meta = {
         "note": "speed only: default-size RANDOM-weight models; no score means anything",

@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         train_and_evaluate(args.runs / f"{TRAIN_TASK}_retrieved", warehouse_flag)
 
         step("summary: task_retrieval_metrics")
-        con = db.connect(warehouse)
+        con = db.connect(warehouse, read_only=True)
         con.sql(
             "SELECT task, dataset, count_episodes, count_successes, count_retrieved,"
             " round(accuracy, 3) AS accuracy, round(precision, 3) AS precision, round(recall, 3) AS recall,"

@@ -9,7 +9,6 @@ import argparse
 import sys
 from pathlib import Path
 
-from zsbr import db
 from zsbr.errors import ZsbrError
 from zsbr.ingest import IngestConfig, ingest_source
 from zsbr.jobs_config import load_entries
@@ -28,7 +27,6 @@ def main(argv: list[str] | None = None) -> int:
         configs, _ = load_entries(args.config, "source", IngestConfig)
         warehouse = Warehouse(args.warehouse)
         summaries = [ingest_source(warehouse, config, force=args.force) for config in configs]
-        db.connect(warehouse).close()
     except ZsbrError as exc:
         print(f"ingest: error: {exc}", file=sys.stderr)
         return 2

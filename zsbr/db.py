@@ -2,25 +2,42 @@
 native tables for the derived data (vectors are scored fastest from DuckDB tables), and the
 layered views of sql/.
 
-`zsbr sql`, the jobs, and the DuckDB CLI (`duckdb warehouse/zsbr.duckdb`) all see the same views.
+DuckDB lets one process open the file read-write, or many processes open it read-only, never
+both. So every zsbr job holds it only for a short step:
+
+- `read(warehouse)`: a read-only connection. It writes nothing: views that are out of date (sql/
+  changed, the warehouse moved) are replaced by temporary views in this connection only.
+- `write(warehouse)`: a read-write connection for one short step (a commit, a refresh); it
+  migrates an older format and refreshes the stored views only when they are out of date.
+
+Either waits while another process holds the file, with a message naming that process, up to the
+lock timeout (--lock-timeout / ZSBR_LOCK_TIMEOUT), then fails with one line. `zsbr sql`, the jobs
+and the DuckDB CLI (`duckdb -readonly warehouse/zsbr.duckdb`) all see the same views.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
+import random
+import re
+import sys
+import time
 from pathlib import Path
 
 import duckdb
 import pyarrow as pa
 
-from zsbr import schemas
+from zsbr import resources, schemas
 from zsbr.errors import ZsbrError
-from zsbr.warehouse import SOURCE_TABLES, Warehouse
+from zsbr.warehouse import FORMAT_VERSION, NOTICE_AFTER_S, SOURCE_TABLES, Warehouse, lock_timeout_s
 
-SQL_DIR = Path(__file__).resolve().parent.parent / "sql"
+SQL_DIR = resources.sql_dir()
 # Loaded in this order; files within a layer in name order (prefix them 01_, 02_, ... when one
 # view of a layer reads another).
 SQL_LAYERS = ("sources", "cache", "scores", "decisions", "metrics")
+META_TABLE = "zsbr_meta"  # key/value: format_version, views_fingerprint
 
 _DUCKDB_SCALARS = {
     pa.string(): "VARCHAR",
@@ -32,6 +49,7 @@ _DUCKDB_SCALARS = {
     pa.float64(): "DOUBLE",
     pa.timestamp("us", tz="UTC"): "TIMESTAMP WITH TIME ZONE",
 }
+_HOLDER = re.compile(r"Conflicting lock is held in (.*?) \(PID (\d+)\)")
 
 
 def duckdb_type(typ: pa.DataType) -> str:
@@ -40,27 +58,186 @@ def duckdb_type(typ: pa.DataType) -> str:
     return _DUCKDB_SCALARS[typ]
 
 
-def connect(warehouse: Warehouse, read_only: bool = False) -> duckdb.DuckDBPyConnection:
-    """Open the warehouse database with every table and view in place."""
+@contextlib.contextmanager
+def read(warehouse: Warehouse):
+    """A read-only connection for the length of the block."""
+    con = open_reader(warehouse)
     try:
-        con = duckdb.connect(str(warehouse.db_path), read_only=read_only and warehouse.db_path.exists())
-    except duckdb.IOException as exc:
-        raise ZsbrError(
-            f"cannot open {warehouse.db_path}: {exc} (is another zsbr job or a DuckDB CLI holding it open?)"
-        ) from exc
-    if not read_only:
-        refresh(con, warehouse)
+        yield con
+    finally:
+        con.close()
+
+
+@contextlib.contextmanager
+def write(warehouse: Warehouse):
+    """A read-write connection for the length of the block: keep the block short."""
+    con = open_writer(warehouse)
+    try:
+        yield con
+    finally:
+        con.close()
+
+
+def connect(warehouse: Warehouse, read_only: bool = False) -> duckdb.DuckDBPyConnection:
+    """An open connection the caller closes (prefer `read` / `write`, which close it for you)."""
+    return open_reader(warehouse) if read_only else open_writer(warehouse)
+
+
+def refresh_views(warehouse: Warehouse) -> None:
+    """Bring the stored views up to date (a short write; nothing when they already are)."""
+    open_writer(warehouse).close()
+
+
+def open_reader(warehouse: Warehouse) -> duckdb.DuckDBPyConnection:
+    """Read-only; a warehouse without a database yet reads as an empty one, held in memory."""
+    if not warehouse.db_path.exists():
+        con = duckdb.connect()
+        _create_objects(con, warehouse, temporary=False)
+        return con
+    con = _open(warehouse.db_path, read_only=True)
+    try:
+        version = _format_version(con)
+        if version is None:  # an empty file (a writer created it and died before its first commit)
+            _create_objects(con, warehouse, temporary=True)
+            return con
+        _check_version(warehouse, version, can_migrate=False)
+        if _stored_fingerprint(con) != views_fingerprint(warehouse):
+            _create_objects(con, warehouse, temporary=True)
+    except BaseException:
+        con.close()
+        raise
     return con
 
 
-def ensure_table(con: duckdb.DuckDBPyConnection, table: str) -> None:
+def open_writer(warehouse: Warehouse) -> duckdb.DuckDBPyConnection:
+    warehouse.prepare_for_writing()
+    con = _open(warehouse.db_path, read_only=False)
+    try:
+        version = _format_version(con)
+        if version is not None:
+            _check_version(warehouse, version, can_migrate=True)
+            if version < FORMAT_VERSION:
+                _migrate(con, warehouse, version)
+        fingerprint = views_fingerprint(warehouse)
+        if version != FORMAT_VERSION or _stored_fingerprint(con) != fingerprint:
+            with transaction(con):
+                _create_objects(con, warehouse, temporary=False)
+                _set_meta(con, format_version=str(FORMAT_VERSION), views_fingerprint=fingerprint)
+    except BaseException:
+        con.close()
+        raise
+    return con
+
+
+def _open(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
+    """duckdb.connect, waiting (with a notice on stderr) while another process holds the file."""
+    timeout = lock_timeout_s()
+    started = time.monotonic()
+    announced = False
+    delay = 0.005
+    while True:
+        try:
+            return duckdb.connect(str(path), read_only=read_only)
+        except duckdb.ConnectionException as exc:
+            # This process already holds the file with the other mode (e.g. a test's writer
+            # connection left open): a reader may share it; a writer waits for it to close.
+            if read_only and "different configuration" in str(exc):
+                return duckdb.connect(str(path))
+            holder = "another connection of this process"
+            if "different configuration" not in str(exc):
+                raise ZsbrError(f"cannot open {path}: {exc}") from exc
+        except duckdb.IOException as exc:
+            if "lock" not in str(exc).lower():
+                raise ZsbrError(f"cannot open {path}: {exc}") from exc
+            match = _HOLDER.search(str(exc))
+            holder = f"held by PID {match.group(2)} ({Path(match.group(1)).name})" if match else "held by another process"
+        waited = time.monotonic() - started
+        if waited > timeout:
+            raise ZsbrError(
+                f"gave up after {timeout:.0f} s waiting for {path} ({holder}); "
+                "raise --lock-timeout / ZSBR_LOCK_TIMEOUT to wait longer"
+            )
+        if not announced and waited > NOTICE_AFTER_S:
+            mode = "read" if read_only else "write"
+            print(f"zsbr: waiting to {mode} {path} ({holder}), up to {timeout:.0f} s", file=sys.stderr, flush=True)
+            announced = True
+        time.sleep(delay * (0.5 + random.random()))  # jitter: two waiters do not retry in step
+        delay = min(delay * 2, 0.2)
+
+
+def _format_version(con) -> int | None:
+    """The stored format version; 1 for a warehouse from before versions were stored; None when empty."""
+    tables = {r[0] for r in con.execute("SELECT table_name FROM duckdb_tables() WHERE schema_name = 'main'").fetchall()}
+    if META_TABLE in tables:
+        rows = con.execute(f"SELECT value FROM {META_TABLE} WHERE key = 'format_version'").fetchall()
+        return int(rows[0][0]) if rows else None
+    return 1 if tables & set(derived_tables()) else None
+
+
+def _check_version(warehouse: Warehouse, version: int, can_migrate: bool) -> None:
+    if version > FORMAT_VERSION:
+        raise ZsbrError(
+            f"warehouse {warehouse.root} has format {version}, newer than this zsbr reads ({FORMAT_VERSION}): "
+            "upgrade zsbr"
+        )
+    if version < FORMAT_VERSION and not can_migrate:
+        raise ZsbrError(
+            f"warehouse {warehouse.root} has format {version}, older than this zsbr reads ({FORMAT_VERSION}): "
+            f"migrate it with `zsbr migrate --warehouse {warehouse.root}` (any writing job also migrates it)"
+        )
+
+
+def _stored_fingerprint(con) -> str | None:
+    rows = con.execute(f"SELECT value FROM {META_TABLE} WHERE key = 'views_fingerprint'").fetchall()
+    return rows[0][0] if rows else None
+
+
+def _set_meta(con, **values: str) -> None:
+    con.execute(f"CREATE TABLE IF NOT EXISTS {META_TABLE} (key VARCHAR PRIMARY KEY, value VARCHAR NOT NULL)")
+    for key, value in values.items():
+        con.execute(f"INSERT OR REPLACE INTO {META_TABLE} VALUES (?, ?)", [key, value])
+
+
+def _migrate(con, warehouse: Warehouse, version: int) -> None:
+    """Bring an older warehouse to FORMAT_VERSION, one step at a time, each in one transaction."""
+    while version < FORMAT_VERSION:
+        with transaction(con):
+            MIGRATIONS[version](con, warehouse)
+            version += 1
+            _set_meta(con, format_version=str(version))
+        print(f"zsbr: migrated warehouse {warehouse.root} to format {version}", file=sys.stderr)
+
+
+def _migrate_1_to_2(con, warehouse: Warehouse) -> None:
+    """Format 2 adds the meta table and job-owned staging; new tables come from schemas/."""
+    for table in derived_tables():
+        ensure_table(con, table)
+
+
+MIGRATIONS = {1: _migrate_1_to_2}  # from version N to N + 1
+
+
+def views_fingerprint(warehouse: Warehouse) -> str:
+    """What the stored views were made from: the view texts, the table contracts, the paths."""
+    digest = hashlib.sha256(str(FORMAT_VERSION).encode())
+    for table in SOURCE_TABLES:
+        digest.update(_source_view_sql(warehouse, table).encode())
+    for table in derived_tables():
+        digest.update(json.dumps(schemas.load(table).names).encode())
+    for path in sql_files():
+        digest.update(path.name.encode() + path.read_bytes())
+    return digest.hexdigest()
+
+
+def ensure_table(con: duckdb.DuckDBPyConnection, table: str, temporary: bool = False) -> None:
     """Create a derived table from its contract in schemas/ if it does not exist yet."""
     spec = schemas.load(table)
     columns = ", ".join(
         f'"{name}" {duckdb_type(typ)}{"" if nullable else " NOT NULL"}' for name, typ, nullable in spec.columns
     )
     key = ", ".join(f'"{k}"' for k in spec.key)
-    con.execute(f'CREATE TABLE IF NOT EXISTS "{table}" ({columns}, PRIMARY KEY ({key}))')
+    temp = "TEMP " if temporary else ""
+    con.execute(f'CREATE {temp}TABLE IF NOT EXISTS "{table}" ({columns}, PRIMARY KEY ({key}))')
 
 
 @contextlib.contextmanager
@@ -90,6 +267,19 @@ def insert(con: duckdb.DuckDBPyConnection, table: str, rows: list[dict] | pa.Tab
         con.unregister("zsbr_new_rows")
 
 
+def sources(warehouse: Warehouse) -> duckdb.DuckDBPyConnection:
+    """An in-memory connection with only the source views (episodes, steps, frames) over Parquet.
+
+    For jobs that stream source rows for a long time: it holds no lock on the database file.
+    """
+    con = duckdb.connect()
+    for table in SOURCE_TABLES:
+        con.execute(f"CREATE VIEW src_{table} AS {_source_view_sql(warehouse, table)}")
+    for path in sorted((SQL_DIR / "sources").glob("*.sql")):
+        con.execute(path.read_text())
+    return con
+
+
 def _source_view_sql(warehouse: Warehouse, table: str) -> str:
     """src_<table>: the committed Parquet files of every source, or an empty typed relation."""
     if any(warehouse.source_dirs()):
@@ -104,18 +294,32 @@ def derived_tables() -> list[str]:
     return sorted(p.stem for p in schemas.SCHEMA_DIR.glob("*.json") if schemas.load(p.stem).storage == "duckdb")
 
 
-def refresh(con: duckdb.DuckDBPyConnection, warehouse: Warehouse) -> None:
+def sql_files() -> list[Path]:
+    """The view files of sql/, in load order."""
+    return [path for layer in SQL_LAYERS for path in sorted((SQL_DIR / layer).glob("*.sql"))]
+
+
+_CREATE_VIEW = re.compile(r"CREATE\s+OR\s+REPLACE\s+VIEW", re.IGNORECASE)
+
+
+def _create_objects(con: duckdb.DuckDBPyConnection, warehouse: Warehouse, temporary: bool) -> None:
     """(Re)create the source views, the derived tables, and the views of sql/, in layer order.
 
-    Source views hold absolute paths, so a moved warehouse is fixed by the next refresh.
+    `temporary`: in this connection only (a read-only one), as TEMP objects that shadow the
+    stored ones. Source views hold absolute paths, so a moved warehouse is fixed by the next refresh.
     """
+    temp = "TEMP " if temporary else ""
     for table in SOURCE_TABLES:
-        con.execute(f"CREATE OR REPLACE VIEW src_{table} AS {_source_view_sql(warehouse, table)}")
+        con.execute(f"CREATE OR REPLACE {temp}VIEW src_{table} AS {_source_view_sql(warehouse, table)}")
+    stored = {r[0] for r in con.execute("SELECT table_name FROM duckdb_tables() WHERE schema_name = 'main'").fetchall()}
     for table in derived_tables():
-        ensure_table(con, table)
-    for layer in SQL_LAYERS:
-        for path in sorted((SQL_DIR / layer).glob("*.sql")):
-            try:
-                con.execute(path.read_text())
-            except duckdb.Error as exc:
-                raise ZsbrError(f"{path.relative_to(SQL_DIR.parent)}: {exc}") from exc
+        if not (temporary and table in stored):
+            ensure_table(con, table, temporary=temporary)
+    for path in sql_files():
+        text = path.read_text()
+        if temporary:
+            text = _CREATE_VIEW.sub("CREATE OR REPLACE TEMP VIEW", text)
+        try:
+            con.execute(text)
+        except duckdb.Error as exc:
+            raise ZsbrError(f"{path.parent.name}/{path.name}: {exc}") from exc

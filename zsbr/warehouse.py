@@ -1,40 +1,53 @@
-"""The warehouse on disk: its layout, format version, and atomic partition commits.
+"""The warehouse on disk: its layout, format versions, job-owned staging and atomic commits.
 
 Layout (all under one root, default ./warehouse, or --warehouse DIR / ZSBR_WAREHOUSE):
 
     sources/<dataset>/<source_id>/   one ingested source: episodes/steps/frames.parquet + _SOURCE.json
-    tables/<table>/...               derived tables written by later jobs (embed, retrieve)
-    zsbr.duckdb                      DuckDB database with the views of sql/ over the Parquet files
-    .staging/                        partitions being written (never read by views)
-    .trash/                          replaced partitions, deleted after the swap
+    tables/<table>/...               files written beside derived tables (e.g. embed run logs)
+    zsbr.duckdb                      DuckDB database: derived tables and the views of sql/ (zsbr.db)
+    .staging/<job_id>/               what one live job is writing; <job_id>.lock is held while it lives
+    .locks/                          one lock file per partition, held while a job writes it
 
-A partition is a directory that appears whole or not at all: it is written under .staging and
-swapped into place by renames. A crash between the two renames of a swap leaves the old
-partition in .trash; `Warehouse.recover()` (run on every open) puts it back.
+A partition is a directory that appears whole or not at all: it is written under its job's
+staging directory and swapped into place by renames. The old partition of a swap waits in the
+job's staging directory between the two renames, so a job killed there leaves it where the next
+writer finds it (owner gone) and puts it back. Staging is removed only when its owner's lock is
+free: a live job's staging is never touched by anyone else. Readers never write here.
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import os
 import re
 import shutil
+import socket
+import sys
+import time
 import uuid
 from pathlib import Path
 
+from filelock import FileLock, Timeout
+
 from zsbr.errors import ZsbrError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # of the warehouse as a whole (zsbr.db checks it on every open and migrates)
+PARTITION_FORMAT_VERSION = 1  # of a source partition's files (_SOURCE.json records it)
 DEFAULT_ROOT = "warehouse"
 ENV_VAR = "ZSBR_WAREHOUSE"
+LOCK_TIMEOUT_ENV_VAR = "ZSBR_LOCK_TIMEOUT"
+DEFAULT_LOCK_TIMEOUT_S = 120.0
 DB_FILE = "zsbr.duckdb"
 SOURCES_DIR = "sources"
 TABLES_DIR = "tables"
 STAGING_DIR = ".staging"
-TRASH_DIR = ".trash"
+LOCKS_DIR = ".locks"
+LEGACY_TRASH_DIR = ".trash"  # format 1 kept replaced partitions here
 MANIFEST_FILE = "_SOURCE.json"
 SOURCE_TABLES = ("episodes", "steps", "frames")
+NOTICE_AFTER_S = 2.0  # a wait longer than this is announced on stderr
 
 _IDENTIFIER = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,63}$")
 
@@ -55,15 +68,29 @@ def resolve_root(root: str | os.PathLike | None = None) -> Path:
     return Path(chosen).expanduser().resolve()
 
 
+def lock_timeout_s() -> float:
+    """How long a job waits for a lock another job holds (--lock-timeout / ZSBR_LOCK_TIMEOUT)."""
+    value = os.environ.get(LOCK_TIMEOUT_ENV_VAR)
+    try:
+        return float(value) if value else DEFAULT_LOCK_TIMEOUT_S
+    except ValueError:
+        raise ZsbrError(f"{LOCK_TIMEOUT_ENV_VAR}={value!r} is not a number of seconds") from None
+
+
 class Warehouse:
-    """Paths and atomic commits for one warehouse root."""
+    """Paths, job-owned staging and atomic partition commits for one warehouse root.
+
+    Constructing one writes nothing: a reader only resolves paths. Writing jobs call
+    `prepare_for_writing()` (zsbr.db does so for every write connection).
+    """
 
     def __init__(self, root: str | os.PathLike | None = None):
         self.root = resolve_root(root)
         if self.root.exists() and not self.root.is_dir():
             raise ZsbrError(f"warehouse {self.root} exists and is not a directory")
-        self.root.mkdir(parents=True, exist_ok=True)
-        self.recover()
+        self._job_lock: FileLock | None = None
+        self._job_dir: Path | None = None
+        self._job_pid: int | None = None
 
     def __repr__(self) -> str:
         return f"Warehouse({str(self.root)!r})"
@@ -87,30 +114,72 @@ class Warehouse:
     def table_dir(self, table: str) -> Path:
         return self.root / TABLES_DIR / table
 
+    def prepare_for_writing(self) -> None:
+        """Create the root if needed and clean up what dead jobs left (never a live job's files)."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.recover()
+
     @contextlib.contextmanager
     def partition(self, final: Path):
         """Yield an empty staging directory; on success it replaces `final` atomically.
 
-        On any exception the staging directory is removed and `final` is untouched.
+        Writers of the same partition take turns (a lock per partition, held until the swap);
+        on any exception the staging directory is removed and `final` is untouched.
         """
-        staging = self.root / STAGING_DIR / f"{final.name}.{uuid.uuid4().hex}"
-        staging.mkdir(parents=True)
+        with self.partition_lock(final):
+            staging = self.job_dir() / f"{final.name}.{uuid.uuid4().hex}"
+            staging.mkdir()
+            try:
+                yield staging
+            except BaseException:
+                shutil.rmtree(staging, ignore_errors=True)
+                raise
+            self._swap(staging, final)
+
+    def partition_lock(self, final: Path):
+        """Hold the lock of one partition (re-entrant within a thread)."""
+        return self.named_lock("-".join(final.relative_to(self.root).parts), f"partition {final.relative_to(self.root)}")
+
+    @contextlib.contextmanager
+    def named_lock(self, name: str, what: str):
+        """Hold .locks/<name>.lock: one job at a time does `what`; others wait up to the lock
+        timeout. The OS frees it when its holder dies."""
+        path = self.root / LOCKS_DIR / f"{name}.lock"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        lock = FileLock(path, is_singleton=True)
+        wait_for_lock(lock, what, "another job holds it")
         try:
-            yield staging
-        except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)
-            raise
-        self._swap(staging, final)
+            yield
+        finally:
+            lock.release()
+
+    def job_dir(self) -> Path:
+        """This process's staging directory, created (with its held lock) on first use."""
+        if self._job_dir is None or self._job_pid != os.getpid():
+            self.prepare_for_writing()
+            job_id = f"{socket.gethostname()}-{os.getpid()}-{int(time.time())}-{uuid.uuid4().hex[:8]}"
+            staging_root = self.root / STAGING_DIR
+            staging_root.mkdir(exist_ok=True)
+            lock = FileLock(staging_root / f"{job_id}.lock")
+            lock.acquire(timeout=0)  # a fresh name: nobody else can hold it
+            (staging_root / job_id).mkdir()  # only after the lock: a directory implies a held lock
+            self._job_lock, self._job_dir, self._job_pid = lock, staging_root / job_id, os.getpid()
+            atexit.register(self._end_job)
+        return self._job_dir
+
+    def _end_job(self) -> None:
+        """At exit: remove this job's (by then empty) staging directory, then free its lock."""
+        if self._job_dir is not None and self._job_pid == os.getpid():
+            _restore_and_remove(self._job_dir)
+            self._job_lock.release()
 
     def _swap(self, staging: Path, final: Path) -> None:
         final.parent.mkdir(parents=True, exist_ok=True)
-        trash_root = self.root / TRASH_DIR
-        trash_root.mkdir(exist_ok=True)
         trashed = None
         if final.exists():
-            trashed = trash_root / uuid.uuid4().hex
+            trashed = self.job_dir() / f"replaced.{uuid.uuid4().hex}"
             trashed.mkdir()
-            # The note lets recover() put the old partition back if we die before the next rename.
+            # The note lets recovery put the old partition back if we die before the next rename.
             (trashed / "origin.json").write_text(json.dumps({"final": str(final)}))
             os.rename(final, trashed / "partition")
         os.rename(staging, final)
@@ -118,26 +187,56 @@ class Warehouse:
             shutil.rmtree(trashed)
 
     def recover(self) -> None:
-        """Undo what an interrupted job left: staging dirs go, half-swapped partitions return."""
-        shutil.rmtree(self.root / STAGING_DIR, ignore_errors=True)
-        trash_root = self.root / TRASH_DIR
-        if not trash_root.is_dir():
-            return
-        for trashed in trash_root.iterdir():
-            origin = trashed / "origin.json"
-            old = trashed / "partition"
-            if origin.is_file() and old.exists():
-                final = Path(json.loads(origin.read_text())["final"])
-                if not final.exists():
-                    os.rename(old, final)
-            shutil.rmtree(trashed, ignore_errors=True)
+        """Clean up after dead jobs: their staging goes, their half-swapped partitions return.
 
-    def remove_partition(self, final: Path) -> None:
-        """Delete a committed partition atomically (rename away, then delete)."""
-        if not final.exists():
-            return
-        trash_root = self.root / TRASH_DIR
-        trash_root.mkdir(exist_ok=True)
-        doomed = trash_root / uuid.uuid4().hex
-        os.rename(final, doomed)
-        shutil.rmtree(doomed)
+        A job's staging directory is touched only once its lock can be taken, i.e. its owner is
+        gone. Format-1 leftovers (.staging/<name>.<uuid>, .trash/) had no owner: they go too.
+        """
+        staging_root = self.root / STAGING_DIR
+        for job in sorted(staging_root.glob("*")) if staging_root.is_dir() else []:
+            if not job.is_dir():
+                continue
+            lock_path = staging_root / f"{job.name}.lock"
+            if not lock_path.exists() and "." in job.name:
+                _restore_and_remove(job)  # format 1: a bare staging directory
+                continue
+            lock = FileLock(lock_path)
+            try:
+                lock.acquire(timeout=0)
+            except Timeout:
+                continue  # its owner is alive
+            try:
+                _restore_and_remove(job)
+            finally:
+                lock.release()
+        legacy_trash = self.root / LEGACY_TRASH_DIR
+        if legacy_trash.is_dir():
+            _restore_and_remove(legacy_trash)
+
+
+def _restore_and_remove(directory: Path) -> None:
+    """Put back each replaced partition a dead job left in `directory`, then delete the rest."""
+    for origin in directory.glob("*/origin.json"):
+        old = origin.parent / "partition"
+        final = Path(json.loads(origin.read_text())["final"])
+        if old.exists() and not final.exists():
+            os.rename(old, final)
+    shutil.rmtree(directory, ignore_errors=True)
+
+
+def wait_for_lock(lock: FileLock, what: str, holder: str) -> None:
+    """Acquire `lock`, announcing the wait on stderr, up to the lock timeout; then a clean error."""
+    try:
+        lock.acquire(timeout=NOTICE_AFTER_S)
+        return
+    except Timeout:
+        pass
+    timeout = lock_timeout_s()
+    print(f"zsbr: waiting for {what} ({holder}), up to {timeout:.0f} s", file=sys.stderr, flush=True)
+    try:
+        lock.acquire(timeout=max(timeout - NOTICE_AFTER_S, 0))
+    except Timeout:
+        raise ZsbrError(
+            f"gave up waiting {timeout:.0f} s for {what} ({holder}); "
+            f"raise --lock-timeout / {LOCK_TIMEOUT_ENV_VAR} to wait longer"
+        ) from None

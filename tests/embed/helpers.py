@@ -15,6 +15,7 @@ LENGTHS = [7, 12, 9]  # steps per demo
 
 
 def ingest(warehouse, tmp_path, dataset="demo", cameras=("agentview",), lengths=LENGTHS, image_size=48):
+    tmp_path.mkdir(parents=True, exist_ok=True)
     path = write_robomimic_hdf5(tmp_path / f"{dataset}.hdf5", lengths=lengths, cameras=cameras, image_size=image_size)
     ingest_source(warehouse, IngestConfig("robomimic", str(path), dataset), progress=False)
     return warehouse

@@ -32,13 +32,9 @@ def requests_for(summary, wanted: list[tuple[str, int]]) -> pa.Table:
 def test_fill_computes_only_the_missing_crops(ingested, tiny_config, tmp_path, warehouse_factory):
     summary = run_embed(ingested, tiny_config(k_crop=2), progress=False)
     requests = requests_for(summary, [("demo_0", 1), ("demo_0", 6), ("demo_0", 4), ("demo_2", 3), ("demo_2", 3)])
-    con = db.connect(ingested)
-    try:
-        filled = fill_missing_crops(con, requests, progress=False)  # CLIP loaded from the models table
-        assert (filled.count_requested, filled.count_written) == (4, 3)  # rank 1 was cached
-        assert fill_missing_crops(con, requests, progress=False).count_written == 0
-    finally:
-        con.close()
+    filled = fill_missing_crops(ingested, requests, progress=False)  # CLIP loaded from the models table
+    assert (filled.count_requested, filled.count_written) == (4, 3)  # rank 1 was cached
+    assert fill_missing_crops(ingested, requests, progress=False).count_written == 0
     got = rows(ingested, "SELECT episode_id, rank FROM crops WHERE rank >= 2 ORDER BY ALL")
     assert got == [("demo_0", 4), ("demo_0", 6), ("demo_2", 3)]
 
@@ -51,15 +47,11 @@ def test_fill_computes_only_the_missing_crops(ingested, tiny_config, tmp_path, w
 
 def test_fill_refuses_requests_it_cannot_serve(ingested, tiny_config):
     summary = run_embed(ingested, tiny_config(k_crop=1), progress=False)
-    con = db.connect(ingested)
-    try:
-        with pytest.raises(ZsbrError, match="lack column"):
-            fill_missing_crops(con, requests_for(summary, [("demo_0", 3)]).drop(["rank"]), progress=False)
-        unknown = requests_for(summary, [("demo_0", 3)]).set_column(7, "clip_key", pa.array(["clip:other:0:fp32"]))
-        with pytest.raises(ZsbrError, match="not in the models table"):
-            fill_missing_crops(con, unknown, progress=False)
-    finally:
-        con.close()
+    with pytest.raises(ZsbrError, match="lack column"):
+        fill_missing_crops(ingested, requests_for(summary, [("demo_0", 3)]).drop(["rank"]), progress=False)
+    unknown = requests_for(summary, [("demo_0", 3)]).set_column(7, "clip_key", pa.array(["clip:other:0:fp32"]))
+    with pytest.raises(ZsbrError, match="not in the models table"):
+        fill_missing_crops(ingested, unknown, progress=False)
 
 
 def test_cli_fills_what_task_missing_crops_reports(ingested, tiny_models, capsys):

@@ -62,7 +62,7 @@ def slow_way(detector, clip, image: Image.Image, prompts: tuple[str, str, str]) 
 
 
 @pytest.mark.parametrize("family", ["owlvit", "owlv2"])
-def test_sql_decisions_match_the_slow_way(con, tiny, tiny_models, family):
+def test_sql_decisions_match_the_slow_way(con, cached_warehouse, tiny, tiny_models, family):
     detector, clip = tiny[family], tiny["clip"]
     frames = last_frames(con, "demo")
     cached_patches = {
@@ -85,7 +85,7 @@ def test_sql_decisions_match_the_slow_way(con, tiny, tiny_models, family):
         config = RetrieveConfig(task.name, "demo", skip_incomplete=True)
         retrieve(con, task, config, detector, clip)
         missing = con.sql("SELECT * FROM task_missing_crops WHERE task = $t", params={"t": task.name}).to_arrow_table()
-        fill_missing_crops(con, missing, clips={clip.model_key: clip}, progress=False)
+        fill_missing_crops(cached_warehouse, missing, clips={clip.model_key: clip}, progress=False)
         summary = retrieve(con, task, RetrieveConfig(task.name, "demo"), detector, clip)
         assert summary.count_episodes == len(frames) and summary.count_skipped == 0
 

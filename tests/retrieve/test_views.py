@@ -99,7 +99,7 @@ def test_whole_image_rule_scores_undetected_frames_on_the_whole_frame(con, tiny,
             assert frame["margin"] == pytest.approx(np.float64(embed) @ direction, abs=1e-5)
 
 
-def test_missing_crops_are_reported_filled_and_never_guessed(con, tiny, tiny_models):
+def test_missing_crops_are_reported_filled_and_never_guessed(con, cached_warehouse, tiny, tiny_models):
     # OWLv2 ranks candidates by objectness, blind to the query: its best box often lacks a crop.
     detector, clip = tiny["owlv2"], tiny["clip"]
     for seed, detect in enumerate(["wooden peg", "red can", "blue tray", "white bin", "square nut"]):
@@ -125,7 +125,7 @@ def test_missing_crops_are_reported_filled_and_never_guessed(con, tiny, tiny_mod
     assert coverage["crop_coverage"] == pytest.approx(sum(f["rank"] < K_CROP for f in frames) / 8)
     assert coverage["count_episodes_uncached"] == 0 and coverage["count_episodes_final_step_uncached"] == 0
 
-    fill_missing_crops(con, missing, clips={clip.model_key: clip}, progress=False)
+    fill_missing_crops(cached_warehouse, missing, clips={clip.model_key: clip}, progress=False)
     assert con.execute("SELECT count(*) FROM task_missing_crops WHERE task = $t", {"t": task.name}).fetchall()[0][0] == 0
     full = retrieve(con, task, RetrieveConfig(task.name, "demo"), detector, clip)
     assert full.count_episodes == 8 and full.count_skipped == 0

@@ -1,10 +1,10 @@
 """The embedding cache: detector candidates, crop and whole-frame CLIP embeddings, once per frame.
 
     run_embed(warehouse, EmbedConfig(dataset=...))      cache what the config asks for
-    fill_missing_crops(con, requests)                   crops a task's retrieval reports missing
+    fill_missing_crops(warehouse, requests)             crops a task's retrieval reports missing
 
 Structure (clip-retrieval's): reader.py plans what is missing and streams those frames,
-mapper.py runs the models on a batch, writer.py commits each batch in one transaction.
+mapper.py runs the models on a batch, writer.py commits in short background transactions.
 """
 
 from zsbr.embed.config import EmbedConfig

@@ -51,15 +51,12 @@ def _fill(warehouse: Warehouse, args) -> int:
     if not args.task:
         raise ZsbrError("--fill-missing-crops needs --task NAME")
     check_identifier(args.task, "task name")
-    con = db.connect(warehouse)
-    try:
-        query = "SELECT * FROM task_missing_crops WHERE task = $task"
-        params = {"task": args.task}
-        if args.dataset:
-            query += " AND dataset = $dataset"
-            params["dataset"] = args.dataset
+    query = "SELECT * FROM task_missing_crops WHERE task = $task"
+    params = {"task": args.task}
+    if args.dataset:
+        query += " AND dataset = $dataset"
+        params["dataset"] = args.dataset
+    with db.read(warehouse) as con:
         requests = con.sql(query, params=params).to_arrow_table()
-        print(fill_missing_crops(con, requests, device=args.device, batch_size=args.batch_size))
-    finally:
-        con.close()
+    print(fill_missing_crops(warehouse, requests, device=args.device, batch_size=args.batch_size))
     return 0

@@ -10,6 +10,9 @@ import time
 from dataclasses import dataclass
 
 import pyarrow as pa
+import pyarrow.compute as pc
+
+from zsbr import db
 
 from zsbr.embed.mapper import EmbedMapper
 from zsbr.embed.reader import FRAME_KEY, plan_crops
@@ -34,19 +37,23 @@ class FillSummary:
         )
 
 
-def clip_from_models_table(con, clip_key: str, device: str = "cpu"):
-    """Load the CLIP model a clip_key was made with, from its `models` row."""
+def clip_source(con, clip_key: str) -> tuple[str, str]:
+    """(name_or_path, dtype) of the CLIP model a clip_key was made with, from its `models` row."""
     rows = con.execute("SELECT name_or_path, dtype FROM models WHERE model_key = ?", [clip_key]).fetchall()
-    row = rows[0] if rows else None
-    if row is None:
+    if not rows:
         raise ZsbrError(f"clip_key {clip_key!r} is not in the models table: embed with that CLIP model first")
-    clip = load_clip(row[0], row[1], device)
+    return rows[0]
+
+
+def load_cached_clip(name_or_path: str, dtype: str, clip_key: str, device: str = "cpu"):
+    """Load a CLIP model and check it still is the one `clip_key` was made with."""
+    clip = load_clip(name_or_path, dtype, device)
     if clip.model_key != clip_key:
-        raise ZsbrError(f"{row[0]} now loads as {clip.model_key}, not {clip_key}: its weights changed since it was cached")
+        raise ZsbrError(f"{name_or_path} now loads as {clip.model_key}, not {clip_key}: its weights changed since it was cached")
     return clip
 
 
-def fill_missing_crops(con, requests: pa.Table, clips=None, device="cpu", batch_size=8, progress=True) -> FillSummary:
+def fill_missing_crops(warehouse, requests: pa.Table, clips=None, device="cpu", batch_size=8, progress=True) -> FillSummary:
     """Compute the crops named by `requests` (rows with REQUEST_COLUMNS) that are not cached.
 
     `clips` maps clip_key -> loaded Clip; keys not in it are loaded from the models table.
@@ -56,21 +63,22 @@ def fill_missing_crops(con, requests: pa.Table, clips=None, device="cpu", batch_
     if missing:
         raise ZsbrError(f"missing-crop requests lack column(s) {missing}")
     clips = dict(clips or {})
-    cursor = con.cursor()
-    cursor.register("requests", requests.select(list(REQUEST_COLUMNS)))
-    pairs = cursor.sql("SELECT DISTINCT detector_key, clip_key FROM requests ORDER BY ALL").fetchall()
-    count_requested = cursor.sql("SELECT count(*) FROM (SELECT DISTINCT * FROM requests)").fetchall()[0][0]
+    requests = requests.select(list(REQUEST_COLUMNS))
+    count_requested = requests.group_by(list(REQUEST_COLUMNS)).aggregate([]).num_rows
+    pairs = sorted(set(zip(requests["detector_key"].to_pylist(), requests["clip_key"].to_pylist())))
     written = 0
     for detector_key, clip_key in pairs:
-        subset = cursor.sql(
-            "SELECT * FROM requests WHERE detector_key = $d AND clip_key = $c", params=dict(d=detector_key, c=clip_key)
-        ).to_arrow_table()
-        plan = plan_crops(con, subset, detector_key, clip_key)
+        subset = requests.filter(
+            pc.and_(pc.equal(requests["detector_key"], detector_key), pc.equal(requests["clip_key"], clip_key))
+        )
+        with db.read(warehouse) as con:
+            plan = plan_crops(con, subset, detector_key, clip_key)
+            if plan.num_rows and clip_key not in clips:
+                name_or_path, dtype = clip_source(con, clip_key)
         if not plan.num_rows:
             continue
         if clip_key not in clips:
-            clips[clip_key] = clip_from_models_table(con, clip_key, device)
+            clips[clip_key] = load_cached_clip(name_or_path, dtype, clip_key, device)
         mapper = EmbedMapper(clips[clip_key], detector_key=detector_key, k_crop=0)
-        written += drive(con, plan, mapper, batch_size, "fill crops", progress)["crops"]
-    cursor.close()
+        written += drive(warehouse, plan, mapper, batch_size, "fill crops", progress)["crops"]
     return FillSummary(count_requested, written, time.perf_counter() - started)

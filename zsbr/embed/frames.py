@@ -55,6 +55,18 @@ class FrameRule:
         wanted = ", ".join(str(s) if s >= 0 else f"last_step + 1 - {-s}" for s in self.steps)
         return f"step_index IN ({wanted})"
 
+    def select(self, num_steps: int) -> list[int]:
+        """The steps of an episode of `num_steps` steps that `where()` selects, ascending (ingest
+        uses it to decode only these frames)."""
+        last = num_steps - 1
+        if self.kind == "last":
+            return [last]
+        if self.kind == "all":
+            return list(range(num_steps))
+        if self.kind == "stride":
+            return sorted({*range(0, num_steps, self.stride), last})
+        return sorted({s if s >= 0 else num_steps + s for s in self.steps} & set(range(num_steps)))
+
 
 def selected_frames_sql(rule: FrameRule) -> str:
     """Frame keys of dataset $dataset on camera $camera that the rule selects."""

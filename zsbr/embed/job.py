@@ -8,6 +8,7 @@ warehouse/tables/embed/<dataset>/runs.jsonl.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -81,37 +82,44 @@ def run_embed(warehouse: Warehouse, config: EmbedConfig, builder=build_models, p
     started = time.perf_counter()
     detector_key, detector_tiny = identify(config.detector, "detector", config.dtype)
     clip_key, clip_tiny = identify(config.clip, "clip", config.dtype)
-    con = db.connect(warehouse)
-    try:
+    # Two embeds of the same frames with the same models would compute them twice: one waits.
+    models_id = hashlib.sha1(f"{detector_key} {clip_key}".encode()).hexdigest()[:12]
+    with warehouse.named_lock(f"embed-{config.dataset}-{models_id}", f"embedding of {config.dataset!r} with these models"):
+        plan, camera, count_selected, counts = _embed(warehouse, config, builder, detector_key, clip_key, progress)
+    summary = EmbedSummary(
+        config.dataset, camera, str(config.frame_rule), detector_key, clip_key, detector_tiny or clip_tiny,
+        count_selected, plan.num_rows, counts, time.perf_counter() - started,
+    )
+    _save_run(warehouse, config, summary)
+    return summary
+
+
+def _embed(warehouse: Warehouse, config: EmbedConfig, builder, detector_key: str, clip_key: str, progress: bool):
+    """Plan (a read), build the models only if there is work, then compute and commit as it goes."""
+    with db.read(warehouse) as con:
         camera = resolve_camera(con, config.dataset, config.camera)
         rule = config.frame_rule
         count_selected = con.execute(
             f"SELECT count(*) FROM ({selected_frames_sql(rule)})", dict(dataset=config.dataset, camera=camera)
         ).fetchall()[0][0]
         plan = plan_embed(con, rule, config.dataset, camera, detector_key, clip_key, config.k_crop)
-        counts = dict.fromkeys(CACHE_TABLES, 0)
-        if plan.num_rows:
-            need_detector = pc.any(plan["needs_boxes"]).as_py()
-            detector, clip = builder(config, need_detector)
+    counts = dict.fromkeys(CACHE_TABLES, 0)
+    if plan.num_rows:
+        need_detector = pc.any(plan["needs_boxes"]).as_py()
+        detector, clip = builder(config, need_detector)
+        with db.write(warehouse) as con:
             register(con, *[m for m in (detector, clip) if m is not None])
-            mapper = EmbedMapper(
-                clip,
-                detector,
-                detector_key=detector_key,
-                top_k=config.top_k,
-                k_crop=config.k_crop,
-                all_patches=config.all_patches,
-                ranking_prompts=catalog.detection_prompts_for_ranking(),
-            )
-            counts = drive(con, plan, mapper, config.batch_size, f"embed {config.dataset}", progress)
-    finally:
-        con.close()
-    summary = EmbedSummary(
-        config.dataset, camera, str(rule), detector_key, clip_key, detector_tiny or clip_tiny,
-        count_selected, plan.num_rows, counts, time.perf_counter() - started,
-    )
-    _save_run(warehouse, config, summary)
-    return summary
+        mapper = EmbedMapper(
+            clip,
+            detector,
+            detector_key=detector_key,
+            top_k=config.top_k,
+            k_crop=config.k_crop,
+            all_patches=config.all_patches,
+            ranking_prompts=catalog.detection_prompts_for_ranking(),
+        )
+        counts = drive(warehouse, plan, mapper, config.batch_size, f"embed {config.dataset}", progress)
+    return plan, camera, count_selected, counts
 
 
 def _save_run(warehouse: Warehouse, config: EmbedConfig, summary: EmbedSummary) -> None:

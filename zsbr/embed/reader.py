@@ -101,14 +101,17 @@ def plan_crops(con, requests: pa.Table, detector_key: str, clip_key: str) -> pa.
         cursor.close()
 
 
-def read_batches(con, plan: pa.Table, batch_size: int) -> Iterator[list[WorkFrame]]:
+def read_batches(warehouse, plan: pa.Table, batch_size: int) -> Iterator[list[WorkFrame]]:
     """The planned frames with their images, `batch_size` at a time.
 
-    Reads through its own cursor, so the writer can commit on `con` while this streams.
+    Reads the source Parquet files through a connection of its own that holds no lock on the
+    warehouse database, so commits and other jobs' reads go on while this streams.
     """
     from PIL import Image
 
-    cursor = con.cursor()
+    from zsbr import db
+
+    cursor = db.sources(warehouse)
     cursor.register("embed_plan", plan)
     sql = f"""
         SELECT p.*, f.image

@@ -6,13 +6,16 @@ from tqdm import tqdm
 
 from zsbr.embed.reader import read_batches
 from zsbr.embed.writer import CacheWriter
+from zsbr.warehouse import Warehouse
 
 
-def drive(con, plan, mapper, batch_size: int, desc: str, progress: bool = True) -> dict[str, int]:
-    """Run `mapper` over every planned frame, committing each batch; returns rows written per table."""
-    writer = CacheWriter(con)
+def drive(warehouse: Warehouse, plan, mapper, batch_size: int, desc: str, progress: bool = True) -> dict[str, int]:
+    """Run `mapper` over every planned frame, committing as it goes; returns rows written per table.
+
+    The progress bar counts committed frames: what another shell's query can already see.
+    """
     with tqdm(total=plan.num_rows, unit="frame", desc=desc, disable=not progress) as bar:
-        for batch in read_batches(con, plan, batch_size):
-            writer.write(mapper(batch))
-            bar.update(len(batch))
+        with CacheWriter(warehouse, on_commit=bar.update) as writer:
+            for batch in read_batches(warehouse, plan, batch_size):
+                writer.write(mapper(batch), len(batch))
     return writer.counts

@@ -13,23 +13,27 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from zsbr import db
 from zsbr.errors import ZsbrError
 from zsbr.ingest.writer import SourceWriter, source_id_for
-from zsbr.warehouse import FORMAT_VERSION, MANIFEST_FILE, Warehouse, check_identifier
+from zsbr.warehouse import MANIFEST_FILE, PARTITION_FORMAT_VERSION, Warehouse, check_identifier
 
-FORMATS = ("robomimic", "rlds")
+FORMATS = ("robomimic", "rlds", "lerobot")
 
 
 @dataclass(frozen=True)
 class IngestConfig:
     """One source to ingest; saved in the partition's _SOURCE.json."""
 
-    format: str  # robomimic (also raw robosuite demo.hdf5) | rlds
+    format: str  # robomimic (also raw robosuite demo.hdf5) | rlds | lerobot
     path: str
     dataset: str
     split: str = "train"  # RLDS split
     episode_prefix: str = ""  # prepended to episode ids, to keep several sources of one dataset apart
     png_level: int = 0  # zlib level of encoded PNG frames (0: Parquet's zstd compresses them)
+    frames: str = "last"  # LeRobot: steps that get frames rows, embed's rule (last | stride:N | all | steps:I,J)
+    camera: str = ""  # LeRobot: one image / video feature (key or short name); empty: every camera
+    skip_missing_videos: bool = False  # LeRobot: ingest episodes whose MP4 is missing without their frames
 
     def __post_init__(self):
         if self.format not in FORMATS:
@@ -39,6 +43,12 @@ class IngestConfig:
             raise ZsbrError(f"episode prefix {self.episode_prefix!r}: use letters, digits, _ - .")
         if not 0 <= self.png_level <= 9:
             raise ZsbrError(f"png level {self.png_level} is not in 0..9")
+        if self.format == "lerobot":
+            from zsbr.embed.frames import FrameRule
+
+            FrameRule.parse(self.frames)
+        elif (self.frames, self.camera, self.skip_missing_videos) != ("last", "", False):
+            raise ZsbrError("frames, camera and skip_missing_videos are options of the lerobot format only")
 
 
 @dataclass
@@ -73,6 +83,13 @@ def _open_reader(config: IngestConfig):
         from zsbr.ingest.robomimic import RobomimicSource
 
         return RobomimicSource(path, png_level=config.png_level), source_id_for(path, path.stem)
+    if config.format == "lerobot":
+        from zsbr.embed.frames import FrameRule
+        from zsbr.ingest.lerobot import LeRobotSource
+
+        rule = FrameRule.parse(config.frames)
+        reader = LeRobotSource(path, rule, config.camera, config.skip_missing_videos, config.png_level)
+        return reader, source_id_for(path, path.resolve().name)
     from zsbr.ingest.rlds import RldsSource
 
     reader = RldsSource(path, split=config.split)
@@ -94,7 +111,7 @@ def _up_to_date(warehouse: Warehouse, config: IngestConfig, source: dict) -> Ing
         return None
     manifest = json.loads(manifest_path.read_text())
     same = all(manifest.get(k) == source[k] for k in ("config", "fingerprint", "source_format"))
-    if not same or manifest.get("format_version") != FORMAT_VERSION:
+    if not same or manifest.get("format_version") != PARTITION_FORMAT_VERSION:
         return None
     return IngestSummary(config.dataset, source["source_id"], source["source_format"], manifest["counts"], [], 0.0, True)
 
@@ -117,17 +134,19 @@ def ingest_source(
         "fingerprint": fingerprint(Path(config.path).resolve()),
         "skipped": reader.skipped,
     }
-    current = None if force else _up_to_date(warehouse, config, source)
-    if current is not None:
-        reader.close()
-        return current
+    # Two jobs ingesting the same source take turns; the second then finds it up to date.
     try:
-        with SourceWriter(warehouse, config.dataset, source, config.episode_prefix) as writer:
-            bar = tqdm(reader, total=len(reader), unit="ep", desc=f"ingest {config.dataset}", disable=not progress)
-            for episode in bar:
-                writer.add(episode)
+        with warehouse.partition_lock(warehouse.source_dir(config.dataset, source_id)):
+            current = None if force else _up_to_date(warehouse, config, source)
+            if current is not None:
+                return current
+            with SourceWriter(warehouse, config.dataset, source, config.episode_prefix) as writer:
+                bar = tqdm(reader, total=len(reader), unit="ep", desc=f"ingest {config.dataset}", disable=not progress)
+                for episode in bar:
+                    writer.add(episode)
     finally:
         reader.close()
+    db.refresh_views(warehouse)  # the first source changes them (the DuckDB CLI reads them as stored)
     return IngestSummary(
         config.dataset, source_id, reader.format, writer.counts, list(reader.skipped), time.perf_counter() - started
     )

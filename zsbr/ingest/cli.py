@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from zsbr import db
 from zsbr.cli import config_fields
 from zsbr.ingest import IngestConfig, ingest_source
 from zsbr.warehouse import Warehouse
@@ -19,7 +18,13 @@ def register(subparsers, common) -> None:
     rlds = formats.add_parser("rlds", parents=[common], help="an RLDS / tfds dataset directory (e.g. bc_z/0.1.0)")
     rlds.add_argument("path", metavar="DIR")
     rlds.add_argument("--split", default="train")
-    for sub in (robomimic, rlds):
+    lerobot = formats.add_parser("lerobot", parents=[common], help="a LeRobot dataset directory (format v2.0, v2.1, v3.0)")
+    lerobot.add_argument("path", metavar="DIR")
+    lerobot.add_argument("--frames", default="last", help="steps whose frames are kept: last (default), stride:N, all")
+    lerobot.add_argument("--camera", default="", help="one image / video feature, e.g. observation.images.top (default: all)")
+    lerobot.add_argument("--skip-missing-videos", action="store_true", help="ingest episodes whose MP4 is missing, without frames")
+    lerobot.add_argument("--png-level", type=int, default=0, help="zlib level of PNG frames (default 0)")
+    for sub in (robomimic, rlds, lerobot):
         sub.add_argument("--dataset", required=True, help="dataset name in the warehouse")
         sub.add_argument("--episode-prefix", default="", help="prefix for episode ids (several sources, one dataset)")
         sub.add_argument("--force", action="store_true", help="re-ingest even if the source is unchanged")
@@ -30,6 +35,5 @@ def run(args) -> int:
     config = IngestConfig(**config_fields(IngestConfig, args))
     warehouse = Warehouse(args.warehouse)
     summary = ingest_source(warehouse, config, force=args.force)
-    db.connect(warehouse).close()  # views now include the new source
     print(summary)
     return 0

@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 from zsbr import __version__, schemas
 from zsbr.errors import ZsbrError
 from zsbr.ingest.episode import Episode, frames_table, steps_table
-from zsbr.warehouse import FORMAT_VERSION, MANIFEST_FILE, SOURCE_TABLES, Warehouse
+from zsbr.warehouse import MANIFEST_FILE, PARTITION_FORMAT_VERSION, SOURCE_TABLES, Warehouse
 
 FLUSH_STEPS = 20_000  # rows buffered before a row group is written
 FLUSH_FRAME_BYTES = 64 << 20
@@ -175,7 +175,7 @@ class SourceWriter:
                 pq.write_table(schemas.load(table).arrow_schema().empty_table(), path, **PARQUET_OPTIONS)
         self._check_collisions()
         manifest = {
-            "format_version": FORMAT_VERSION,
+            "format_version": PARTITION_FORMAT_VERSION,
             "zsbr_version": __version__,
             "dataset": self.dataset,
             **self.source,

@@ -26,12 +26,9 @@ def run_list(args) -> int:
     from zsbr import db
     from zsbr.warehouse import Warehouse
 
-    con = db.connect(Warehouse(args.warehouse))
-    try:
+    with db.read(Warehouse(args.warehouse)) as con:
         con.sql(
             "SELECT model_key, kind, name_or_path, embed_dim, image_size, is_tiny_random, created_at "
             "FROM models ORDER BY kind, model_key"
         ).show(max_width=200)
-    finally:
-        con.close()
     return 0

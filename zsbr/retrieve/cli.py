@@ -69,7 +69,8 @@ def _model_options(parser: argparse.ArgumentParser) -> None:
 def run_task(args) -> int:
     from zsbr.retrieve import tasks
 
-    con = db.connect(Warehouse(args.warehouse))
+    warehouse = Warehouse(args.warehouse)
+    con = db.connect(warehouse, read_only=args.action in ("list", "show"))
     try:
         if args.action == "add":
             defaults = catalog.load().get("defaults", {})
@@ -113,29 +114,26 @@ def run_retrieve(args) -> int:
     from zsbr.retrieve.tasks import get_task
 
     config = RetrieveConfig(**config_fields(RetrieveConfig, args))
-    con = db.connect(Warehouse(args.warehouse))
-    try:
+    warehouse = Warehouse(args.warehouse)
+    with db.read(warehouse) as con:
         task = get_task(con, config.task)
-        try:
-            detector = load_detector(config.detector or task.detector, config.dtype, config.device)
-            clip = load_clip(config.clip or task.clip, config.dtype, config.device)
-        except ZsbrError as exc:
-            raise ZsbrError(f"{exc} (retrieve takes the directories as --detector DIR --clip DIR)") from exc
+    try:  # loading models takes seconds: outside any lock
+        detector = load_detector(config.detector or task.detector, config.dtype, config.device)
+        clip = load_clip(config.clip or task.clip, config.dtype, config.device)
+    except ZsbrError as exc:
+        raise ZsbrError(f"{exc} (retrieve takes the directories as --detector DIR --clip DIR)") from exc
+    with db.write(warehouse) as con:
         print(retrieve(con, task, config, detector, clip))
-        if args.metrics:
+    if args.metrics:
+        with db.read(warehouse) as con:
             print(format_metrics(retrieval_metrics(con, task.name, config.dataset)))
-    finally:
-        con.close()
     return 0
 
 
 def run_report(args) -> int:
     from zsbr.retrieve.report import write_report
 
-    con = db.connect(Warehouse(args.warehouse))
-    try:
+    with db.read(Warehouse(args.warehouse)) as con:
         path = write_report(con, args.task, args.dataset, args.out, gallery=args.gallery)
-    finally:
-        con.close()
     print(f"wrote {path}")
     return 0

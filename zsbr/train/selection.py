@@ -9,9 +9,9 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-import duckdb
 import pyarrow.dataset as pads
 
+from zsbr import db
 from zsbr.errors import ZsbrError
 from zsbr.warehouse import Warehouse
 
@@ -86,18 +86,8 @@ TINY_WARNING = "retrieved with TINY RANDOM-WEIGHT models: the selection is meani
 
 def retrieval_decisions(warehouse: Warehouse, task: str, dataset: str) -> tuple[dict[str, bool], dict]:
     """episode_id -> retrieved, and the models that decided (detector_key, clip_key, is_tiny_random)."""
-    if not warehouse.db_path.exists():
-        raise ZsbrError(f"{warehouse.db_path} does not exist: run the retrieval for task {task!r} first")
-    try:
-        con = duckdb.connect(str(warehouse.db_path), read_only=True)
-    except duckdb.Error as exc:
-        raise ZsbrError(f"cannot open {warehouse.db_path} read-only: {exc}") from exc
-    try:
+    with db.read(warehouse) as con:
         rows = con.execute(RETRIEVED_SQL, {"task": task, "dataset": dataset}).fetchall()
-    except duckdb.CatalogException as exc:
-        raise ZsbrError(f"{warehouse.db_path} has no retrievals table: run the retrieval for task {task!r} first") from exc
-    finally:
-        con.close()
     if not rows:
         raise ZsbrError(f"no retrievals for task {task!r} on dataset {dataset!r}: run the retrieval first")
     models = {row[2:] for row in rows}
