@@ -5,9 +5,10 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
+from zsbr import resources
 from zsbr.errors import ZsbrError
 
-CATALOG_PATH = Path(__file__).resolve().parent.parent / "jobs" / "tasks.toml"
+CATALOG_PATH = resources.catalog_path()
 
 
 def load(path: Path = CATALOG_PATH) -> dict:

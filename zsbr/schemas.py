@@ -8,13 +8,13 @@ from __future__ import annotations
 import functools
 import json
 from dataclasses import dataclass
-from pathlib import Path
 
 import pyarrow as pa
 
+from zsbr import resources
 from zsbr.errors import ZsbrError
 
-SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
+SCHEMA_DIR = resources.schema_dir()
 
 _SCALARS = {
     "string": pa.string(),

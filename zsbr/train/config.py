@@ -15,11 +15,12 @@ import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from zsbr import resources
 from zsbr.errors import ZsbrError
 from zsbr.warehouse import check_identifier
 
 SELECTIONS = ("all", "success_only", "retrieved")
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent.parent / "jobs" / "train" / "bc_rnn_gmm.toml"
+DEFAULT_CONFIG_PATH = resources.train_config_path("bc_rnn_gmm")
 
 
 def _require(condition: bool, message: str) -> None:
