@@ -1,6 +1,7 @@
-"""Ingest throughput vs. a plain h5py read of the same arrays, and peak memory.
+"""Ingest throughput vs. a plain read of the same data (h5py; PyAV for LeRobot video), and peak memory.
 
     .venv/bin/python bench/ingest.py [--size-gb 1.0] [--keep]
+    .venv/bin/python bench/ingest.py --format lerobot [--episodes 30] [--steps 120]
 
 Generates (once, cached under bench/out/) a robomimic-format file of at least --size-gb with
 84x84 agentview and eye-in-hand images in obs/ and next_obs/, as robomimic's image datasets have.
@@ -8,6 +9,13 @@ Then, each in a fresh subprocess so peak RSS is its own, with the file in the pa
   read:   h5py reads every array that ingest reads (actions, states, rewards, dones, obs/*), demo by demo
   ingest: `zsbr ingest robomimic` into a fresh warehouse
 Goal: ingest at least half the read rate (MB/s of those arrays), peak memory under 1 GB.
+
+--format lerobot generates (once, cached) a LeRobot v3.0 dataset of 640x480 AV1 video at 30 fps
+(libsvtav1, crf 30, g 2: LeRobot's encoder settings), 15 episodes per MP4, and for each frame rule
+(last, stride:5) runs, each in a fresh subprocess:
+  decode: PyAV alone decodes the same frames (per episode: seek, decode forward, RGB only the wanted ones)
+  ingest: `zsbr ingest lerobot --frames RULE` into a fresh warehouse (decode + PNG + Parquet)
+Goal: ingest within 1.5x the decode floor's time.
 """
 
 from __future__ import annotations
@@ -23,7 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
+ROOT = Path(__file__).resolve().parents[1]
 OUT = Path(__file__).resolve().parent / "out"
+LEROBOT_RULES = ("last", "stride:5")
+LEROBOT_CAMERA = "observation.images.front"
 STEPS_PER_DEMO = 150
 IMAGE = 84
 
@@ -95,6 +106,119 @@ def phase_ingest(path: str, warehouse: str) -> dict:
     return {"seconds": seconds, "steps": summary.counts["steps"], "frames": summary.counts["frames"], "parquet_bytes": written}
 
 
+def lerobot_frame(index: int, camera: int = 0) -> np.ndarray:
+    """A 480x640 camera-like frame: shading, a fixed sensor-noise texture shifting a little, a moving box."""
+    y, x = np.mgrid[0:480, 0:640]
+    frame = np.stack([x * 0.3, y * 0.4, (x + y) * 0.2], axis=-1)
+    frame += np.roll(np.random.default_rng(camera).integers(0, 24, (480, 640, 1)), index % 7, axis=1)
+    left = 100 + (2 * index) % 440
+    frame[200:280, left : left + 80] = (200, 60, 40)
+    return np.clip(frame, 0, 255).astype(np.uint8)
+
+
+def generate_lerobot(root: Path, episodes: int, steps: int) -> None:
+    sys.path.insert(0, str(ROOT))  # tests.fixtures writes the real LeRobot v3.0 layout
+    from tests.fixtures.lerobot import write_lerobot_v3
+
+    tmp = root.with_suffix(".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    write_lerobot_v3(tmp, lengths=[steps] * episodes, cameras=("front",), episodes_per_file=15, fps=30,
+                     frame=lerobot_frame)
+    tmp.rename(root)
+
+
+def rule_steps(rule: str, n: int) -> list[int]:
+    return [n - 1] if rule == "last" else sorted({*range(0, n, int(rule.split(":")[1])), n - 1})
+
+
+def phase_decode(root: str, rule: str) -> dict:
+    """PyAV only: the frames `rule` selects, per episode one seek then decoding forward."""
+    import av
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    fps = json.loads((root / "meta/info.json").read_text())["fps"]
+    meta = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    key = f"videos/{LEROBOT_CAMERA}"
+    started = time.perf_counter()
+    frames = 0
+    for file_index in sorted({m[f"{key}/file_index"] for m in meta}):
+        with av.open(str(root / f"{key}/chunk-000/file-{file_index:03d}.mp4")) as container:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            for m in (m for m in meta if m[f"{key}/file_index"] == file_index):
+                times = iter([m[f"{key}/from_timestamp"] + s / fps for s in rule_steps(rule, m["length"])])
+                wanted = next(times)
+                container.seek(int(wanted / stream.time_base), stream=stream)
+                for frame in container.decode(stream):
+                    if frame.time > wanted - 1e-4:
+                        frame.to_ndarray(format="rgb24")
+                        frames += 1
+                        wanted = next(times, None)
+                        if wanted is None:
+                            break
+    return {"seconds": time.perf_counter() - started, "episodes": len(meta), "frames": frames}
+
+
+def phase_ingest_lerobot(root: str, rule: str, warehouse: str) -> dict:
+    import zsbr.ingest.lerobot  # noqa: F401  (imports outside the timing, as the decode phase's `import av`)
+    from zsbr.ingest import IngestConfig, ingest_source
+    from zsbr.warehouse import Warehouse
+
+    started = time.perf_counter()
+    config = IngestConfig("lerobot", root, "bench", frames=rule, camera=LEROBOT_CAMERA)
+    summary = ingest_source(Warehouse(warehouse), config, progress=False)
+    counts = summary.counts
+    return {"seconds": time.perf_counter() - started, "episodes": counts["episodes"], "frames": counts["frames"]}
+
+
+def main_lerobot(args) -> None:
+    OUT.mkdir(parents=True, exist_ok=True)
+    root = OUT / f"lerobot_v3_{args.episodes}x{args.steps}"
+    if not root.exists():
+        print(f"generating {root} (AV1 encoding, ~{args.episodes * args.steps / 50:.0f} s) ...", flush=True)
+        generate_lerobot(root, args.episodes, args.steps)
+    subprocess.run(["cat", *map(str, root.rglob("*.mp4")), *map(str, root.rglob("*.parquet"))],
+                   stdout=subprocess.DEVNULL, check=True)  # warm the page cache for both
+    warehouse = OUT / "ingest_warehouse"
+    report = {"dataset": f"{args.episodes} episodes x {args.steps} steps, 640x480 AV1 30 fps", "load_at_start": _load()}
+    for rule in LEROBOT_RULES:
+        runs = {}
+        for name in ("decode", "ingest", "decode_again"):
+            shutil.rmtree(warehouse, ignore_errors=True)
+            phase = ("decode", root, rule) if name.startswith("decode") else ("ingest_lerobot", root, rule, warehouse)
+            runs[name] = run_phase(*map(str, phase))
+        floor = min(runs["decode"], runs["decode_again"], key=lambda r: r["seconds"])
+        ingest = runs["ingest"]
+        if ingest["frames"] != floor["frames"]:
+            raise SystemExit(f"{rule}: ingest kept {ingest['frames']} frames, the decode floor {floor['frames']}")
+        report[rule] = {
+            "frames": ingest["frames"],
+            "decode_floor": _rates(floor),
+            "ingest": {**_rates(ingest), "peak_rss_mb": round(ingest["maxrss_mb"])},
+            "ingest_over_floor_time": round(ingest["seconds"] / floor["seconds"], 2),
+        }
+    report["load_at_end"] = _load()
+    print(json.dumps(report, indent=2))
+    (OUT / "ingest_lerobot.json").write_text(json.dumps(report, indent=2) + "\n")
+    for rule in LEROBOT_RULES:
+        ratio = report[rule]["ingest_over_floor_time"]
+        verdict = "met" if ratio <= 1.5 else "NOT met"
+        print(f"{rule}: ingest takes {ratio}x the PyAV decode floor's time: goal <= 1.5x {verdict}")
+    shutil.rmtree(warehouse, ignore_errors=True)
+    if not args.keep:
+        shutil.rmtree(root)
+
+
+def _rates(run: dict) -> dict:
+    return {"seconds": round(run["seconds"], 2), "episodes_per_s": round(run["episodes"] / run["seconds"], 1),
+            "frames_per_s": round(run["frames"] / run["seconds"], 1)}
+
+
+def _load() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
 def run_phase(*args: str) -> dict:
     out = subprocess.run([sys.executable, __file__, "--phase", *args], capture_output=True, text=True)
     if out.returncode:
@@ -108,13 +232,21 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size-gb", type=float, default=1.0)
     parser.add_argument("--keep", action="store_true", help="keep the generated file for the next run")
+    parser.add_argument("--format", choices=("robomimic", "lerobot"), default="robomimic")
+    parser.add_argument("--episodes", type=int, default=30, help="lerobot: episodes to generate")
+    parser.add_argument("--steps", type=int, default=120, help="lerobot: steps (frames) per episode")
     parser.add_argument("--phase", nargs="+", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.phase:
         name, *rest = args.phase
-        result = phase_read(*rest) if name == "read" else phase_ingest(*rest)
+        phases = {"read": phase_read, "ingest": phase_ingest, "decode": phase_decode,
+                  "ingest_lerobot": phase_ingest_lerobot}
+        result = phases[name](*rest)
         result["maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         print(json.dumps(result))
+        return
+    if args.format == "lerobot":
+        main_lerobot(args)
         return
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / f"robomimic_{args.size_gb:g}gb.hdf5"

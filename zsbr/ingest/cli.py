@@ -1,4 +1,4 @@
-"""`zsbr ingest robomimic FILE` / `zsbr ingest rlds DIR`: one source into the warehouse."""
+"""`zsbr ingest robomimic FILE | rlds DIR | lerobot DIR`: one source into the warehouse."""
 
 from __future__ import annotations
 
@@ -18,11 +18,13 @@ def register(subparsers, common) -> None:
     rlds = formats.add_parser("rlds", parents=[common], help="an RLDS / tfds dataset directory (e.g. bc_z/0.1.0)")
     rlds.add_argument("path", metavar="DIR")
     rlds.add_argument("--split", default="train")
-    lerobot = formats.add_parser("lerobot", parents=[common], help="a LeRobot dataset directory (format v2.0, v2.1, v3.0)")
+    lerobot = formats.add_parser("lerobot", parents=[common], help="a LeRobot dataset directory (v2.0, v2.1, v3.0)")
     lerobot.add_argument("path", metavar="DIR")
-    lerobot.add_argument("--frames", default="last", help="steps whose frames are kept: last (default), stride:N, all")
-    lerobot.add_argument("--camera", default="", help="one image / video feature, e.g. observation.images.top (default: all)")
-    lerobot.add_argument("--skip-missing-videos", action="store_true", help="ingest episodes whose MP4 is missing, without frames")
+    lerobot.add_argument("--frames", default="last", help="steps that get frames: last (default), stride:N, all")
+    lerobot.add_argument("--camera", default="", help="one camera, e.g. observation.images.top (default: all)")
+    lerobot.add_argument(
+        "--skip-missing-videos", action="store_true", help="ingest episodes whose MP4 is missing, without frames"
+    )
     lerobot.add_argument("--png-level", type=int, default=0, help="zlib level of PNG frames (default 0)")
     for sub in (robomimic, rlds, lerobot):
         sub.add_argument("--dataset", required=True, help="dataset name in the warehouse")
