@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
@@ -32,9 +30,8 @@ def test_first_run_fills_the_cache_and_a_second_run_does_no_forward_pass(ingeste
     assert again.count_planned == 0 and again.counts == {"boxes": 0, "crops": 0, "frame_embeds": 0}
     assert dict(counter.calls) == before and len(counter.builds) == 1  # no model built, no forward
     assert rows(ingested, "SELECT count(*) FROM boxes")[0][0] == NUM_FRAMES * 32
-    log = (ingested.table_dir("embed") / "demo" / "runs.jsonl").read_text().splitlines()
-    assert [json.loads(line)["summary"]["count_planned"] for line in log] == [NUM_FRAMES, 0]
-    assert json.loads(log[0])["config"]["detector"] == config.detector
+    recorded = rows(ingested, "SELECT count_planned, detector_key, top_k, status FROM embed_runs ORDER BY started_at")
+    assert recorded == [(NUM_FRAMES, summary.detector_key, 32, "done"), (0, summary.detector_key, 32, "done")]
 
 
 def test_cached_rows_reproduce_the_models(ingested, tiny_config, tiny_models):

@@ -1,22 +1,22 @@
 """The embed job: cache detector candidates, crop and whole-frame CLIP embeddings, once per frame.
 
-Plan what is missing for (dataset, camera, frame rule, detector key, CLIP key); if anything is,
-build the models and run reader -> mapper -> writer over it. A second run plans nothing and
-loads no model. Each run's config and summary are appended to
-warehouse/tables/embed/<dataset>/runs.jsonl.
+Plan what is missing for (dataset, camera, frame rule, detector key, CLIP key, boxes per frame);
+if anything is, build the models and run reader -> mapper -> writer over it. A second run with
+the same settings plans nothing and loads no model; a larger --top-k or --all-patches adds the
+missing ranks to the cached frames. Each run's settings and counts are recorded in the
+`embed_runs` table (zsbr.embed.runs).
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import time
-from dataclasses import asdict, dataclass
-
-import pyarrow.compute as pc
+from collections import Counter
+from dataclasses import dataclass, field
 
 from zsbr import catalog, db
-from zsbr.embed.config import EmbedConfig
+from zsbr.embed import runs
+from zsbr.embed.config import EmbedConfig, detector_num_patches
 from zsbr.embed.frames import selected_frames_sql
 from zsbr.embed.mapper import CACHE_TABLES, EmbedMapper
 from zsbr.embed.reader import plan_embed
@@ -40,6 +40,10 @@ class EmbedSummary:
     count_planned: int  # of those, frames with something missing
     counts: dict  # rows written per table
     seconds: float
+    boxes_per_frame: int = 0  # candidate boxes each frame should have
+    all_patches: bool = False
+    extended: dict = field(default_factory=dict)  # boxes a frame had -> frames that got the missing ranks
+    run_id: str = ""  # embed_runs.run_id
 
     def __str__(self) -> str:
         rate = self.count_planned / self.seconds if self.seconds else 0.0
@@ -48,6 +52,13 @@ class EmbedSummary:
             f"embed {self.dataset}/{self.camera} [{self.frames}]: {self.count_selected} frames selected, "
             f"{self.count_selected - self.count_planned} already cached, {self.count_planned} computed "
             f"in {self.seconds:.1f} s ({rate:.2f} frames/s)",
+        ]
+        wanted = f"all {self.boxes_per_frame} patches" if self.all_patches else str(self.boxes_per_frame)
+        for had, count in sorted(self.extended.items()):
+            lines.append(
+                f"  {count} frames: {self.boxes_per_frame - had} more candidate boxes each (top-k {had} -> {wanted})"
+            )
+        lines += [
             f"  wrote {c.get('boxes', 0)} boxes, {c.get('crops', 0)} crops, {c.get('frame_embeds', 0)} frame embeds",
             f"  detector {self.detector_key}",
             f"  clip     {self.clip_key}",
@@ -82,49 +93,75 @@ def run_embed(warehouse: Warehouse, config: EmbedConfig, builder=build_models, p
     started = time.perf_counter()
     detector_key, detector_tiny = identify(config.detector, "detector", config.dtype)
     clip_key, clip_tiny = identify(config.clip, "clip", config.dtype)
+    ranking_prompts = catalog.detection_prompts_for_ranking()
+    run = runs.EmbedRun(
+        dataset=config.dataset, camera="", frames=str(config.frame_rule), detector_key=detector_key, clip_key=clip_key,
+        top_k=config.top_k, k_crop=config.k_crop, all_patches=config.all_patches,
+        boxes_per_frame=config.boxes_per_frame(detector_num_patches(config.detector)),
+        **runs.Ranking.of(detector_key, ranking_prompts).fields(),
+    )
     # Two embeds of the same frames with the same models would compute them twice: one waits.
     models_id = hashlib.sha1(f"{detector_key} {clip_key}".encode()).hexdigest()[:12]
     with warehouse.named_lock(f"embed-{config.dataset}-{models_id}", f"embedding of {config.dataset!r} with these models"):
-        plan, camera, count_selected, counts = _embed(warehouse, config, builder, detector_key, clip_key, progress)
-    summary = EmbedSummary(
-        config.dataset, camera, str(config.frame_rule), detector_key, clip_key, detector_tiny or clip_tiny,
-        count_selected, plan.num_rows, counts, time.perf_counter() - started,
+        plan, counts, extended = _embed(warehouse, config, builder, run, ranking_prompts, progress)
+    return EmbedSummary(
+        config.dataset, run.camera, run.frames, detector_key, clip_key, detector_tiny or clip_tiny,
+        run.count_selected, plan.num_rows, counts, time.perf_counter() - started,
+        boxes_per_frame=run.boxes_per_frame, all_patches=config.all_patches, extended=dict(extended), run_id=run.run_id,
     )
-    _save_run(warehouse, config, summary)
-    return summary
 
 
-def _embed(warehouse: Warehouse, config: EmbedConfig, builder, detector_key: str, clip_key: str, progress: bool):
-    """Plan (a read), build the models only if there is work, then compute and commit as it goes."""
+def _embed(warehouse: Warehouse, config: EmbedConfig, builder, run: runs.EmbedRun, ranking_prompts, progress: bool):
+    """Plan (a read), build the models only if there is work, then compute and commit as it goes.
+    Returns the plan, the rows written per table and {boxes a frame had: frames extended}.
+
+    The run is recorded as started in the write that registers the models (before any cache row
+    is committed) and as done or failed at the end.
+    """
     with db.read(warehouse) as con:
-        camera = resolve_camera(con, config.dataset, config.camera)
+        run.camera = camera = resolve_camera(con, config.dataset, config.camera)
         rule = config.frame_rule
-        count_selected = con.execute(
+        run.count_selected = con.execute(
             f"SELECT count(*) FROM ({selected_frames_sql(rule)})", dict(dataset=config.dataset, camera=camera)
         ).fetchall()[0][0]
-        plan = plan_embed(con, rule, config.dataset, camera, detector_key, clip_key, config.k_crop)
+        plan = plan_embed(con, rule, config.dataset, camera, run.detector_key, run.clip_key, config.k_crop, run.boxes_per_frame)
+        recorded = runs.recorded_rankings(con, config.dataset, camera, run.detector_key)
+    needs_boxes = plan["needs_boxes"].to_pylist()
+    cached = [c for c, needs in zip(plan["cached_boxes"].to_pylist(), needs_boxes) if needs and c]
+    run.count_planned, run.count_box_frames, run.count_extended = plan.num_rows, sum(needs_boxes), len(cached)
+    verify = runs.check_extension(
+        recorded, run.ranked_by, config.dataset, camera, run.detector_key, len(cached), min(cached, default=0)
+    )
     counts = dict.fromkeys(CACHE_TABLES, 0)
     if plan.num_rows:
-        need_detector = pc.any(plan["needs_boxes"]).as_py()
-        detector, clip = builder(config, need_detector)
-        with db.write(warehouse) as con:
+        detector, clip = builder(config, run.count_box_frames > 0)
+        with db.write(warehouse) as con, db.transaction(con):
             register(con, *[m for m in (detector, clip) if m is not None])
+            runs.record(con, run)
         mapper = EmbedMapper(
             clip,
             detector,
-            detector_key=detector_key,
+            detector_key=run.detector_key,
             top_k=config.top_k,
             k_crop=config.k_crop,
             all_patches=config.all_patches,
-            ranking_prompts=catalog.detection_prompts_for_ranking(),
+            ranking_prompts=ranking_prompts,
+            verify_cached_ranks=verify,
         )
-        counts = drive(warehouse, plan, mapper, config.batch_size, f"embed {config.dataset}", progress)
-    return plan, camera, count_selected, counts
+        try:
+            counts = drive(warehouse, plan, mapper, config.batch_size, f"embed {config.dataset}", progress)
+        except BaseException:
+            _record_quietly(warehouse, run.finish("failed"))
+            raise
+    with db.write(warehouse) as con:
+        runs.record(con, run.finish("done", counts))
+    return plan, counts, Counter(cached)
 
 
-def _save_run(warehouse: Warehouse, config: EmbedConfig, summary: EmbedSummary) -> None:
-    """Append the config and summary to the run log beside the cache (tables/embed/<dataset>/runs.jsonl)."""
-    path = warehouse.table_dir("embed") / config.dataset / "runs.jsonl"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as log:
-        log.write(json.dumps({"config": asdict(config), "summary": asdict(summary)}, default=str) + "\n")
+def _record_quietly(warehouse: Warehouse, run: runs.EmbedRun) -> None:
+    """Best effort (the run is failing already): a run left `started` reads as unfinished."""
+    try:
+        with db.write(warehouse) as con:
+            runs.record(con, run)
+    except Exception:  # noqa: BLE001  (the original error is the one to report)
+        pass

@@ -13,9 +13,13 @@ import pyarrow as pa
 
 from zsbr import schemas
 from zsbr.embed.reader import FRAME_KEY, WorkFrame
+from zsbr.embed.runs import drop_command
+from zsbr.errors import ZsbrError
 from zsbr.ingest.episode import float_lists
 
 CACHE_TABLES = ("boxes", "crops", "frame_embeds")
+# How far (relative to the frame's largest score) rounding may reorder candidates between runs.
+RANK_TOLERANCE = {"fp32": 1e-4, "bf16": 5e-2}
 
 
 @dataclass
@@ -53,10 +57,15 @@ class EmbedMapper:
     """Detector candidates (top-K per frame), then one CLIP pass over crops and whole frames.
 
     `detector` may be None when no frame needs boxes (filling crops of cached boxes only);
-    `detector_key` then names the detector the cached boxes came from.
+    `detector_key` then names the detector the cached boxes came from. A frame with some boxes
+    cached gets only the missing ranks: the best patches not cached yet, in ranking order, after
+    the cached ones (with the same ranking these are exactly the ranks a fresh run writes there).
+    `verify_cached_ranks`: first check that the cached boxes are the best under this ranking (for
+    boxes whose ranking was not recorded); a frame where they are not stops the run.
     """
 
-    def __init__(self, clip, detector=None, detector_key=None, top_k=32, k_crop=8, all_patches=False, ranking_prompts=()):
+    def __init__(self, clip, detector=None, detector_key=None, top_k=32, k_crop=8, all_patches=False, ranking_prompts=(),
+                 verify_cached_ranks=False):
         self.clip = clip
         self.detector = detector
         self.detector_key = detector_key or detector.model_key
@@ -64,12 +73,13 @@ class EmbedMapper:
         self.k_crop = k_crop
         self.all_patches = all_patches
         self.ranking_prompts = list(ranking_prompts)
+        self.verify_cached_ranks = verify_cached_ranks
 
     def __call__(self, frames: list[WorkFrame]) -> EmbedRows:
         boxes, new_crops = self._detect([f for f in frames if f.needs_boxes])
         crop_keys, crop_windows, crop_images = [], [], []
         for frame in frames:
-            for rank, box in new_crops.get(frame.key, list(zip(frame.crop_ranks, frame.crop_boxes))):
+            for rank, box in [*zip(frame.crop_ranks, frame.crop_boxes), *new_crops.get(frame.key, [])]:
                 window = crop_window(box, *frame.image.size)
                 crop_keys.append((*frame.key, rank))
                 crop_windows.append(list(window))
@@ -95,38 +105,57 @@ class EmbedMapper:
         return EmbedRows(boxes=boxes, crops=crops, frame_embeds=frame_embeds)
 
     def _detect(self, frames: list[WorkFrame]) -> tuple[pa.Table, dict]:
-        """Boxes rows of frames without cached boxes, and per frame the (rank, box) pairs to crop."""
+        """Boxes rows of the ranks frames miss, and per frame the new (rank, box) pairs to crop."""
         if not frames:
             return _table("boxes", [], {c: [] for c in schemas.load("boxes").names if c not in FRAME_KEY}), {}
         detector = self.detector
         candidates = detector.candidates(detector.pixel_values([f.image for f in frames]))
         scores = detector.ranking_scores(candidates, self.ranking_prompts)
         keep = scores.shape[1] if self.all_patches else min(self.top_k, scores.shape[1])
-        order = np.argsort(-scores, axis=1, kind="stable")[:, :keep]  # [frames, keep] patch indices
-
-        def picked(values: np.ndarray) -> np.ndarray:  # [frames, patches, ...] -> [frames * keep, ...]
-            index = order.reshape(order.shape + (1,) * (values.ndim - 2))
-            return np.take_along_axis(values, index, axis=1).reshape(len(frames) * keep, *values.shape[2:])
-
-        cxcywh = picked(candidates.boxes_cxcywh)
-        sizes = np.repeat([f.image.size for f in frames], keep, axis=0)  # (width, height) per row
-        xyxy = np.stack([detector.frame_boxes(box, w, h) for box, (w, h) in zip(cxcywh, sizes)])
-        count = len(frames) * keep
+        order = np.argsort(-scores, axis=1, kind="stable")  # [frames, patches], best first
+        rows_frame, rows_rank, rows_patch = [], [], []
+        for i, frame in enumerate(frames):
+            cached = np.asarray(frame.cached_patches, dtype=np.int64)
+            if self.verify_cached_ranks and len(cached):
+                self._check_cached_ranks(frame, scores[i], cached)
+            fresh = order[i][~np.isin(order[i], cached)][: max(keep - len(cached), 0)]
+            rows_frame.append(np.full(len(fresh), i))
+            rows_rank.append(np.arange(len(cached), len(cached) + len(fresh)))
+            rows_patch.append(fresh)
+        at = np.concatenate(rows_frame), np.concatenate(rows_patch)  # fancy index [rows] into [frames, patches, ...]
+        ranks = np.concatenate(rows_rank).astype(np.int32)
+        cxcywh = candidates.boxes_cxcywh[at]
+        sizes = [frames[i].image.size for i in at[0]]  # (width, height) per row
+        xyxy = np.stack([detector.frame_boxes(box, w, h) for box, (w, h) in zip(cxcywh, sizes)]) if len(ranks) else cxcywh
+        count = len(ranks)
         objectness = candidates.objectness
         columns = {
             "detector_key": [self.detector_key] * count,
-            "rank": pa.array(np.tile(np.arange(keep, dtype=np.int32), len(frames))),
-            "patch_index": pa.array(order.ravel().astype(np.int32)),
+            "rank": pa.array(ranks),
+            "patch_index": pa.array(at[1].astype(np.int32)),
             "box_cxcywh": _vectors(cxcywh),
             "box_xyxy": _vectors(xyxy),
-            "objectness": pa.array(picked(objectness) if objectness is not None else [None] * count, pa.float32()),
-            "class_embed": _vectors(picked(candidates.class_embed)),
-            "logit_shift": pa.array(picked(candidates.logit_shift)),
-            "logit_scale": pa.array(picked(candidates.logit_scale)),
+            "objectness": pa.array(objectness[at] if objectness is not None else [None] * count, pa.float32()),
+            "class_embed": _vectors(candidates.class_embed[at]),
+            "logit_shift": pa.array(candidates.logit_shift[at]),
+            "logit_scale": pa.array(candidates.logit_scale[at]),
         }
-        keys = [f.key for f in frames for _ in range(keep)]
-        to_crop = {
-            f.key: [(rank, xyxy[i * keep + rank].tolist()) for rank in range(min(self.k_crop, keep))]
-            for i, f in enumerate(frames)
-        }
-        return _table("boxes", keys, columns), to_crop
+        to_crop: dict = {}
+        for row, (i, rank) in enumerate(zip(at[0], ranks)):
+            if rank < self.k_crop:
+                to_crop.setdefault(frames[i].key, []).append((int(rank), xyxy[row].tolist()))
+        return _table("boxes", [frames[i].key for i in at[0]], columns), to_crop
+
+    def _check_cached_ranks(self, frame: WorkFrame, scores: np.ndarray, cached: np.ndarray) -> None:
+        """The cached patches must score at least as well as every other (up to the dtype's rounding)."""
+        rest = np.setdiff1d(np.arange(len(scores)), cached)
+        if not len(rest):
+            return
+        tolerance = RANK_TOLERANCE.get(self.detector.dtype, RANK_TOLERANCE["fp32"]) * (1 + np.abs(scores).max())
+        if scores[rest].max() > scores[cached].min() + tolerance:
+            raise ZsbrError(
+                f"frame {'/'.join(map(str, frame.key))}: its {len(cached)} cached boxes of {self.detector_key} are not "
+                "the best ones under this run's ranking, and their own ranking was not recorded (a run from before "
+                f"zsbr recorded it): adding more would mix two rankings. Keep what is cached (--top-k {len(cached)}), "
+                f"or drop these boxes and recompute them: {drop_command(frame.key[0], frame.key[3], self.detector_key)}"
+            )

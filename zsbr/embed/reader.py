@@ -1,15 +1,17 @@
 """Reader: plan which cache rows are missing, then stream just those frames, decoded, in batches.
 
-A plan is one row per frame with work left: whether its detector boxes are missing, whether its
-whole-frame CLIP embedding is missing, and which of its cached boxes still lack a crop embedding.
-Everything already cached is left out, which is what makes a second run do nothing.
+A plan is one row per frame with work left: whether it has fewer detector boxes cached than the
+run wants (none yet, or fewer than a larger --top-k or --all-patches asks for: then the patches
+already cached, best first, so the missing ranks are added after them), whether its whole-frame
+CLIP embedding is missing, and which of its cached boxes still lack a crop embedding. Everything
+already cached is left out, which is what makes a second run with the same settings do nothing.
 """
 
 from __future__ import annotations
 
 import io
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import pyarrow as pa
 
@@ -29,19 +31,36 @@ class WorkFrame:
 
     key: tuple  # (dataset, episode_id, step_index, camera)
     image: "object"  # PIL.Image in RGB
-    needs_boxes: bool
+    needs_boxes: bool  # fewer boxes cached than wanted
     needs_frame_embed: bool
     crop_ranks: list[int]  # cached boxes whose crop embedding is missing ...
     crop_boxes: list[list[float]]  # ... and their box_xyxy
+    cached_patches: list[int] = field(default_factory=list)  # needs_boxes: patch_index of cached ranks 0, 1, ...
 
 
-def plan_embed(con, rule: FrameRule, dataset: str, camera: str, detector_key: str, clip_key: str, k_crop: int) -> pa.Table:
-    """The frames the rule selects that miss boxes, a frame embedding, or crops of cached boxes."""
+def plan_embed(
+    con, rule: FrameRule, dataset: str, camera: str, detector_key: str, clip_key: str, k_crop: int, boxes_per_frame: int
+) -> pa.Table:
+    """The frames the rule selects that have fewer than `boxes_per_frame` boxes, miss a frame
+    embedding, or miss crops of cached boxes (rank < k_crop).
+
+    Columns: the frame key, needs_boxes, needs_frame_embed, crop_ranks, crop_boxes, cached_boxes
+    (how many boxes the frame has) and, where needs_boxes, cached_patches (their patch_index by rank).
+    """
     sql = f"""
         WITH selected AS ({selected_frames_sql(rule)}),
-        box_frames AS (
-            SELECT DISTINCT dataset, episode_id, step_index, camera FROM boxes
-            WHERE detector_key = $detector_key AND dataset = $dataset AND camera = $camera
+        cached_boxes AS (
+            SELECT * FROM boxes WHERE detector_key = $detector_key AND dataset = $dataset AND camera = $camera
+        ),
+        box_counts AS (
+            SELECT dataset, episode_id, step_index, camera, count(*) AS cached_boxes
+            FROM cached_boxes GROUP BY ALL
+        ),
+        short_patches AS (
+            SELECT b.dataset, b.episode_id, b.step_index, b.camera, list(b.patch_index ORDER BY b.rank) AS cached_patches
+            FROM cached_boxes AS b
+            JOIN box_counts AS n ON {_on('n', 'b')} AND n.cached_boxes < $boxes_per_frame
+            GROUP BY ALL
         ),
         embedded_frames AS (
             SELECT dataset, episode_id, step_index, camera FROM frame_embeds
@@ -55,25 +74,30 @@ def plan_embed(con, rule: FrameRule, dataset: str, camera: str, detector_key: st
             SELECT b.dataset, b.episode_id, b.step_index, b.camera,
                    list(b.rank ORDER BY b.rank) AS crop_ranks,
                    list(b.box_xyxy ORDER BY b.rank) AS crop_boxes
-            FROM boxes AS b
-            WHERE b.detector_key = $detector_key AND b.dataset = $dataset AND b.camera = $camera
-              AND b.rank < $k_crop
+            FROM cached_boxes AS b
+            WHERE b.rank < $k_crop
               AND NOT EXISTS (SELECT 1 FROM cached_crops AS c WHERE {_on('c', 'b')} AND c.rank = b.rank)
             GROUP BY b.dataset, b.episode_id, b.step_index, b.camera
         )
         SELECT s.dataset, s.episode_id, s.step_index, s.camera,
-               bf.dataset IS NULL AS needs_boxes,
+               coalesce(n.cached_boxes, 0) < $boxes_per_frame AS needs_boxes,
                ef.dataset IS NULL AS needs_frame_embed,
                coalesce(u.crop_ranks, []::INTEGER[]) AS crop_ranks,
-               coalesce(u.crop_boxes, []::FLOAT[][]) AS crop_boxes
+               coalesce(u.crop_boxes, []::FLOAT[][]) AS crop_boxes,
+               coalesce(n.cached_boxes, 0)::INTEGER AS cached_boxes,
+               coalesce(p.cached_patches, []::INTEGER[]) AS cached_patches
         FROM selected AS s
-        LEFT JOIN box_frames AS bf ON {_on('bf', 's')}
+        LEFT JOIN box_counts AS n ON {_on('n', 's')}
+        LEFT JOIN short_patches AS p ON {_on('p', 's')}
         LEFT JOIN embedded_frames AS ef ON {_on('ef', 's')}
         LEFT JOIN uncropped_boxes AS u ON {_on('u', 's')}
-        WHERE bf.dataset IS NULL OR ef.dataset IS NULL OR u.dataset IS NOT NULL
+        WHERE coalesce(n.cached_boxes, 0) < $boxes_per_frame OR ef.dataset IS NULL OR u.dataset IS NOT NULL
         ORDER BY s.dataset, s.episode_id, s.step_index
     """
-    params = dict(dataset=dataset, camera=camera, detector_key=detector_key, clip_key=clip_key, k_crop=k_crop)
+    params = dict(
+        dataset=dataset, camera=camera, detector_key=detector_key, clip_key=clip_key, k_crop=k_crop,
+        boxes_per_frame=boxes_per_frame,
+    )
     return con.sql(sql, params=params).to_arrow_table()
 
 
@@ -130,6 +154,7 @@ def read_batches(warehouse, plan: pa.Table, batch_size: int) -> Iterator[list[Wo
                         needs_frame_embed=row["needs_frame_embed"],
                         crop_ranks=row["crop_ranks"],
                         crop_boxes=row["crop_boxes"],
+                        cached_patches=row.get("cached_patches") or [],
                     )
                 )
                 if len(batch) == batch_size:

@@ -1,4 +1,5 @@
-"""`zsbr models tiny --out DIR` (tiny random test models) and `zsbr models list` (the models table)."""
+"""`zsbr models tiny --out DIR` (tiny random test models) and `zsbr models list` (the models table,
+and per dataset, camera and model pair the embed settings recorded in embed_runs)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,9 @@ def register(subparsers, common) -> None:
     tiny = actions.add_parser("tiny", parents=[common], help="write tiny random CLIP, OWL-ViT and OWLv2 (offline)")
     tiny.add_argument("--out", default=".models/tiny", help="directory to write clip/, owlvit/, owlv2/ into")
     tiny.set_defaults(func=run_tiny)
-    listing = actions.add_parser("list", parents=[common], help="show the models registered in the warehouse")
+    listing = actions.add_parser(
+        "list", parents=[common], help="show the models registered in the warehouse and the embed settings of their caches"
+    )
     listing.set_defaults(func=run_list)
 
 
@@ -24,6 +27,7 @@ def run_tiny(args) -> int:
 
 def run_list(args) -> int:
     from zsbr import db
+    from zsbr.embed.runs import settings_summary
     from zsbr.warehouse import Warehouse
 
     with db.read(Warehouse(args.warehouse)) as con:
@@ -31,4 +35,10 @@ def run_list(args) -> int:
             "SELECT model_key, kind, name_or_path, embed_dim, image_size, is_tiny_random, created_at "
             "FROM models ORDER BY kind, model_key"
         ).show(max_width=200)
+        settings = settings_summary(con)
+        if settings.shape[0]:
+            print("embed settings (table embed_runs; boxes = candidate boxes per frame):")
+            settings.show(max_width=250)
+        else:
+            print("no embed runs recorded (table embed_runs)")
     return 0
