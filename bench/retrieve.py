@@ -158,6 +158,19 @@ def naive_seconds_per_frame() -> tuple[float, str]:
     return DESIGN_NAIVE_SECONDS_PER_FRAME, "DESIGN.md figures (OWL-ViT B/32 0.57 frames/s + CLIP 6.5 crops/s, fp32)"
 
 
+def retrieve_on_own_connection(warehouse: Warehouse, i: int, detector, clip) -> float:
+    """What `zsbr retrieve` does since the warehouse is shared: open for writing, retrieve, close
+    (a new task, so its text encoders run too); the seconds from opening to closed."""
+    task = Task(f"bench_own_{i}", (f"a wooden peg {i}",), (f"a wooden square nut on wooden rod {i}",),
+                (f"a wooden rod {i}",), "bench", "bench", threshold=0.1)
+    with db.write(warehouse) as con:
+        add_task(con, task)
+    began = time.perf_counter()
+    with db.write(warehouse) as con:
+        retrieve(con, task, RetrieveConfig(task.name, DATASET), detector, clip)
+    return time.perf_counter() - began
+
+
 def bench_size(n: int, detector, clip, repeat: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="zsbr_bench_retrieve_") as tmp:
         warehouse = Warehouse(tmp)
@@ -182,9 +195,13 @@ def bench_size(n: int, detector, clip, repeat: int) -> dict:
                     "SELECT episode_id, retrieved FROM retrievals WHERE task = $t", {"t": task.name}
                 ).fetchall())
                 agree = np.mean([written[f"ep_{j:07d}"] == bool(r) for j, r in enumerate(retrieved)])
+                con.close()
+                own_connection = retrieve_on_own_connection(warehouse, i, detector, clip)
+                con = db.connect(warehouse)
                 runs.append({
                     "end_to_end_seconds": summary.seconds["total"], "sql_seconds": summary.seconds["sql"],
                     "write_seconds": summary.seconds["write"], "text_encode_seconds": summary.seconds["prompts"],
+                    "own_connection_seconds": own_connection,
                     "floor_seconds": floor, "peak_added_mb": memory.added_mb, "retrieved": summary.count_retrieved,
                     "decisions_agreeing_with_floor": float(agree),
                 })
@@ -197,10 +214,11 @@ def bench_size(n: int, detector, clip, repeat: int) -> dict:
         finally:
             con.close()
     best = min(runs, key=lambda r: r["end_to_end_seconds"])  # the fastest run, whole
+    own = min(r["own_connection_seconds"] for r in runs)
     floor = min(r["floor_seconds"] for r in runs)
     return {
         "frames": n, "vectors": n * (BOXES + CROPS + 1), "build_seconds": build_seconds, "runs": runs,
-        "best": best, "floor_seconds": floor,
+        "best": best, "floor_seconds": floor, "own_connection_seconds": own,
         "end_to_end_over_floor": best["end_to_end_seconds"] / floor,
         "sql_and_write_over_floor": (best["sql_seconds"] + best["write_seconds"]) / floor,
         "peak_added_mb": max(r["peak_added_mb"] for r in runs),
@@ -212,6 +230,10 @@ def bench_size(n: int, detector, clip, repeat: int) -> dict:
 def report(results: list[dict], naive_per_frame: float, naive_source: str) -> str:
     rows = [
         ("end to end, new task (s)", lambda r: f"{r['best']['end_to_end_seconds']:.3f}"),
+        # Side by side, same run: the connection held open (the old path), and the short write
+        # connection that `zsbr retrieve` opens and closes now (opening included).
+        ("  on its own connection (s)", lambda r: f"{r['own_connection_seconds']:.3f}"),
+        ("  own connection / held", lambda r: f"{r['own_connection_seconds'] / r['best']['end_to_end_seconds']:.2f}"),
         ("  text encoders, 3 prompts (s)", lambda r: f"{r['best']['text_encode_seconds']:.3f}"),
         ("  SQL views (s)", lambda r: f"{r['best']['sql_seconds']:.3f}"),
         ("  write retrievals (s)", lambda r: f"{r['best']['write_seconds']:.3f}"),

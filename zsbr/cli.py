@@ -14,10 +14,12 @@ import os
 import sys
 
 from zsbr.errors import ZsbrError
+from zsbr.warehouse import DEFAULT_LOCK_TIMEOUT_S, LOCK_TIMEOUT_ENV_VAR
 
 COMMAND_MODULES = (
     "zsbr.ingest.cli",
     "zsbr.sql_cli",
+    "zsbr.warehouse_cli",
     "zsbr.sim.cli",
     "zsbr.models.cli",
     "zsbr.embed.cli",
@@ -46,6 +48,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="warehouse directory (default: $ZSBR_WAREHOUSE or ./warehouse)",
     )
+    common.add_argument(
+        "--lock-timeout",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help=f"how long to wait for a lock another job holds (default: ${LOCK_TIMEOUT_ENV_VAR} or {DEFAULT_LOCK_TIMEOUT_S:.0f})",
+    )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(subparsers, common)
@@ -56,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # tensorflow's C++ start-up chatter
     args = build_parser().parse_args(argv)
+    if getattr(args, "lock_timeout", None) is not None:
+        os.environ[LOCK_TIMEOUT_ENV_VAR] = str(args.lock_timeout)  # read by every lock wait, subprocesses too
     try:
         return int(args.func(args) or 0)
     except ZsbrError as exc:

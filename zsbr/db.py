@@ -92,17 +92,17 @@ def open_reader(warehouse: Warehouse) -> duckdb.DuckDBPyConnection:
     """Read-only; a warehouse without a database yet reads as an empty one, held in memory."""
     if not warehouse.db_path.exists():
         con = duckdb.connect()
-        _create_objects(con, warehouse, temporary=False)
+        create_objects(con, warehouse, temporary=False)
         return con
     con = _open(warehouse.db_path, read_only=True)
     try:
         version = _format_version(con)
         if version is None:  # an empty file (a writer created it and died before its first commit)
-            _create_objects(con, warehouse, temporary=True)
+            create_objects(con, warehouse, temporary=True)
             return con
         _check_version(warehouse, version, can_migrate=False)
         if _stored_fingerprint(con) != views_fingerprint(warehouse):
-            _create_objects(con, warehouse, temporary=True)
+            create_objects(con, warehouse, temporary=True)
     except BaseException:
         con.close()
         raise
@@ -121,7 +121,7 @@ def open_writer(warehouse: Warehouse) -> duckdb.DuckDBPyConnection:
         fingerprint = views_fingerprint(warehouse)
         if version != FORMAT_VERSION or _stored_fingerprint(con) != fingerprint:
             with transaction(con):
-                _create_objects(con, warehouse, temporary=False)
+                create_objects(con, warehouse, temporary=False)
                 _set_meta(con, format_version=str(FORMAT_VERSION), views_fingerprint=fingerprint)
     except BaseException:
         con.close()
@@ -209,9 +209,12 @@ def _migrate(con, warehouse: Warehouse, version: int) -> None:
 
 
 def _migrate_1_to_2(con, warehouse: Warehouse) -> None:
-    """Format 2 adds the meta table and job-owned staging; new tables come from schemas/."""
+    """Format 2 adds the meta table, job-owned staging and embed_runs (filled from the old run logs)."""
+    from zsbr.embed.runs import import_legacy_runs
+
     for table in derived_tables():
         ensure_table(con, table)
+    import_legacy_runs(con, warehouse)
 
 
 MIGRATIONS = {1: _migrate_1_to_2}  # from version N to N + 1
@@ -302,7 +305,7 @@ def sql_files() -> list[Path]:
 _CREATE_VIEW = re.compile(r"CREATE\s+OR\s+REPLACE\s+VIEW", re.IGNORECASE)
 
 
-def _create_objects(con: duckdb.DuckDBPyConnection, warehouse: Warehouse, temporary: bool) -> None:
+def create_objects(con: duckdb.DuckDBPyConnection, warehouse: Warehouse, temporary: bool = False) -> None:
     """(Re)create the source views, the derived tables, and the views of sql/, in layer order.
 
     `temporary`: in this connection only (a read-only one), as TEMP objects that shadow the

@@ -22,6 +22,7 @@ WRITING = {
     getattr(duckdb.StatementType, name)
     for name in ("INSERT", "UPDATE", "DELETE", "MERGE_INTO", "CREATE", "CREATE_FUNC", "DROP", "ALTER", "VACUUM")
 }
+DEFINING = {duckdb.StatementType.CREATE, duckdb.StatementType.DROP, duckdb.StatementType.ALTER}
 _UPDATED_TABLE = re.compile(r'^\s*UPDATE\s+(?:main\.)?"?(\w+)"?', re.IGNORECASE)
 
 
@@ -62,6 +63,8 @@ def run(args) -> int:
                 f"refused, nothing changed: the statement would {'; '.join(lost)} "
                 "(the embedding cache costs hours to recompute; add --allow-cache-loss if you mean it)"
             )
+        if any(s.type in DEFINING for s in statements):
+            db.create_objects(con, warehouse)  # the views follow sql/, whatever the statement did to them
         status = _show(relation, args)
     return status
 

@@ -3,7 +3,6 @@
 Layout (all under one root, default ./warehouse, or --warehouse DIR / ZSBR_WAREHOUSE):
 
     sources/<dataset>/<source_id>/   one ingested source: episodes/steps/frames.parquet + _SOURCE.json
-    tables/<table>/...               files written beside derived tables (e.g. embed run logs)
     zsbr.duckdb                      DuckDB database: derived tables and the views of sql/ (zsbr.db)
     .staging/<job_id>/               what one live job is writing; <job_id>.lock is held while it lives
     .locks/                          one lock file per partition, held while a job writes it
@@ -17,7 +16,6 @@ free: a live job's staging is never touched by anyone else. Readers never write 
 
 from __future__ import annotations
 
-import atexit
 import contextlib
 import json
 import os
@@ -48,6 +46,7 @@ LEGACY_TRASH_DIR = ".trash"  # format 1 kept replaced partitions here
 MANIFEST_FILE = "_SOURCE.json"
 SOURCE_TABLES = ("episodes", "steps", "frames")
 NOTICE_AFTER_S = 2.0  # a wait longer than this is announced on stderr
+ORPHAN_LOCK_AGE_S = 60.0  # a lock file with no staging directory is a dead job's once this old
 
 _IDENTIFIER = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,63}$")
 
@@ -90,7 +89,7 @@ class Warehouse:
             raise ZsbrError(f"warehouse {self.root} exists and is not a directory")
         self._job_lock: FileLock | None = None
         self._job_dir: Path | None = None
-        self._job_pid: int | None = None
+        self._job_users = 0  # partitions open in this job (see _job)
 
     def __repr__(self) -> str:
         return f"Warehouse({str(self.root)!r})"
@@ -126,15 +125,15 @@ class Warehouse:
         Writers of the same partition take turns (a lock per partition, held until the swap);
         on any exception the staging directory is removed and `final` is untouched.
         """
-        with self.partition_lock(final):
-            staging = self.job_dir() / f"{final.name}.{uuid.uuid4().hex}"
+        with self.partition_lock(final), self._job() as job_dir:
+            staging = job_dir / f"{final.name}.{uuid.uuid4().hex}"
             staging.mkdir()
             try:
                 yield staging
             except BaseException:
                 shutil.rmtree(staging, ignore_errors=True)
                 raise
-            self._swap(staging, final)
+            self._swap(staging, final, job_dir)
 
     def partition_lock(self, final: Path):
         """Hold the lock of one partition (re-entrant within a thread)."""
@@ -153,31 +152,38 @@ class Warehouse:
         finally:
             lock.release()
 
-    def job_dir(self) -> Path:
-        """This process's staging directory, created (with its held lock) on first use."""
-        if self._job_dir is None or self._job_pid != os.getpid():
+    @contextlib.contextmanager
+    def _job(self):
+        """This job's staging directory, with its lock held, for as long as the block runs.
+
+        Made when the first partition of the job opens and removed when the last one closes,
+        so staging exists only while a job writes; nested partitions share it.
+        """
+        if not self._job_users:
             self.prepare_for_writing()
-            job_id = f"{socket.gethostname()}-{os.getpid()}-{int(time.time())}-{uuid.uuid4().hex[:8]}"
+            host = re.sub(r"[^A-Za-z0-9_-]", "_", socket.gethostname())
+            job_id = f"{host}-{os.getpid()}-{int(time.time())}-{uuid.uuid4().hex[:8]}"
             staging_root = self.root / STAGING_DIR
             staging_root.mkdir(exist_ok=True)
-            lock = FileLock(staging_root / f"{job_id}.lock")
-            lock.acquire(timeout=0)  # a fresh name: nobody else can hold it
-            (staging_root / job_id).mkdir()  # only after the lock: a directory implies a held lock
-            self._job_lock, self._job_dir, self._job_pid = lock, staging_root / job_id, os.getpid()
-            atexit.register(self._end_job)
-        return self._job_dir
+            self._job_lock = FileLock(staging_root / f"{job_id}.lock")
+            self._job_lock.acquire(timeout=0)  # a fresh name: nobody else can hold it
+            self._job_dir = staging_root / job_id
+            self._job_dir.mkdir()  # only after the lock: a directory implies a held lock
+        self._job_users += 1
+        try:
+            yield self._job_dir
+        finally:
+            self._job_users -= 1
+            if not self._job_users:
+                _restore_and_remove(self._job_dir)
+                Path(self._job_lock.lock_file).unlink(missing_ok=True)
+                self._job_lock.release()
 
-    def _end_job(self) -> None:
-        """At exit: remove this job's (by then empty) staging directory, then free its lock."""
-        if self._job_dir is not None and self._job_pid == os.getpid():
-            _restore_and_remove(self._job_dir)
-            self._job_lock.release()
-
-    def _swap(self, staging: Path, final: Path) -> None:
+    def _swap(self, staging: Path, final: Path, job_dir: Path) -> None:
         final.parent.mkdir(parents=True, exist_ok=True)
         trashed = None
         if final.exists():
-            trashed = self.job_dir() / f"replaced.{uuid.uuid4().hex}"
+            trashed = job_dir / f"replaced.{uuid.uuid4().hex}"
             trashed.mkdir()
             # The note lets recovery put the old partition back if we die before the next rename.
             (trashed / "origin.json").write_text(json.dumps({"final": str(final)}))
@@ -193,25 +199,37 @@ class Warehouse:
         gone. Format-1 leftovers (.staging/<name>.<uuid>, .trash/) had no owner: they go too.
         """
         staging_root = self.root / STAGING_DIR
-        for job in sorted(staging_root.glob("*")) if staging_root.is_dir() else []:
-            if not job.is_dir():
-                continue
-            lock_path = staging_root / f"{job.name}.lock"
-            if not lock_path.exists() and "." in job.name:
-                _restore_and_remove(job)  # format 1: a bare staging directory
-                continue
-            lock = FileLock(lock_path)
-            try:
-                lock.acquire(timeout=0)
-            except Timeout:
-                continue  # its owner is alive
-            try:
-                _restore_and_remove(job)
-            finally:
-                lock.release()
+        for entry in sorted(staging_root.iterdir()) if staging_root.is_dir() else []:
+            if entry.is_dir() and "." in entry.name:  # format 1 (job ids have no dots)
+                _restore_and_remove(entry)
+            elif entry.is_dir():
+                lock_path = staging_root / f"{entry.name}.lock"
+                if lock_path.exists():  # it always does: a job takes its lock before it makes its directory
+                    _clean_if_dead(lock_path, entry)
+            elif entry.suffix == ".lock" and not entry.with_suffix("").exists():
+                # A job that died before making its directory; the age covers a live job
+                # between creating its lock file and taking the lock.
+                with contextlib.suppress(FileNotFoundError):  # cleaned with its directory just now
+                    if time.time() - entry.stat().st_mtime > ORPHAN_LOCK_AGE_S:
+                        _clean_if_dead(entry, None)
         legacy_trash = self.root / LEGACY_TRASH_DIR
         if legacy_trash.is_dir():
             _restore_and_remove(legacy_trash)
+
+
+def _clean_if_dead(lock_path: Path, job_dir: Path | None) -> None:
+    """If nobody holds `lock_path`, undo and remove the dead job's directory, then its lock file."""
+    lock = FileLock(lock_path)
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        return  # its owner is alive
+    try:
+        if job_dir is not None:
+            _restore_and_remove(job_dir)
+        lock_path.unlink(missing_ok=True)
+    finally:
+        lock.release()
 
 
 def _restore_and_remove(directory: Path) -> None:

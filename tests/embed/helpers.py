@@ -22,11 +22,8 @@ def ingest(warehouse, tmp_path, dataset="demo", cameras=("agentview",), lengths=
 
 
 def rows(warehouse, sql, params=None) -> list[tuple]:
-    con = db.connect(warehouse)
-    try:
+    with db.read(warehouse) as con:
         return con.execute(sql, params or []).fetchall()
-    finally:
-        con.close()
 
 
 def frame_image(warehouse, episode_id, step_index, camera="agentview") -> Image.Image:

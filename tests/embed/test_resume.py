@@ -3,39 +3,21 @@
 from __future__ import annotations
 
 import os
-import re
-import select
 import signal
 import subprocess
-import sys
-import time
 
 from tests.embed.helpers import LENGTHS, assert_rows_close, ingest, rows
+from tests.processes import wait_for_progress, zsbr_command
 from zsbr.embed import run_embed
 
 CACHE = {t: f"SELECT * FROM {t} ORDER BY ALL" for t in ("boxes", "crops", "frame_embeds")}
 
 
 def embed_command(warehouse, tiny_models) -> list[str]:
-    return [
-        sys.executable, "-m", "zsbr.cli", "embed", "--warehouse", str(warehouse.root), "--dataset", "demo",
-        "--frames", "stride:2", "--batch-size", "1", "--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"],
-    ]
-
-
-def wait_for_progress(process, minimum: int, timeout: float = 240) -> int:
-    """Read the progress bar until at least `minimum` frames are committed; return that count."""
-    seen, deadline = b"", time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([process.stderr], [], [], 1.0)
-        if ready:
-            chunk = os.read(process.stderr.fileno(), 65536)
-            assert chunk, f"embed exited early: {seen.decode(errors='replace')[-2000:]}"
-            seen += chunk
-            done = [int(n) for n in re.findall(rb"\| *(\d+)/\d+ \[", seen)]
-            if done and done[-1] >= minimum:
-                return done[-1]
-    raise AssertionError(f"no progress within {timeout} s: {seen.decode(errors='replace')[-2000:]}")
+    return zsbr_command(
+        "embed", "--warehouse", str(warehouse.root), "--dataset", "demo", "--frames", "stride:2", "--batch-size", "1",
+        "--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"],
+    )
 
 
 def test_kill_9_then_rerun_loses_and_duplicates_nothing(ingested, tiny_models, tmp_path, warehouse_factory, tiny_config):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -23,7 +24,11 @@ def run_cli(capsys, *argv) -> tuple[int, str]:
 
 
 def tree(root) -> list[str]:
-    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and p.name != "zsbr.duckdb")
+    # Lock files (.locks/) are how jobs take turns, not data: they stay, as pip's and HF's do.
+    return sorted(
+        str(p.relative_to(root)) for p in root.rglob("*")
+        if p.is_file() and p.name != "zsbr.duckdb" and p.relative_to(root).parts[0] != ".locks"
+    )
 
 
 @pytest.fixture
@@ -105,7 +110,7 @@ def test_a_killed_ingest_leaves_the_warehouse_as_it_was_and_a_rerun_completes(tm
     assert proc.poll() is None, "ingest finished before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    Warehouse(root)  # opening recovers: staging is cleared
+    Warehouse(root).prepare_for_writing()  # the next writer recovers: the dead job's staging goes
     assert tree(root) == before
     assert subprocess.run(cmd, capture_output=True).returncode == 0
     import duckdb
@@ -115,17 +120,43 @@ def test_a_killed_ingest_leaves_the_warehouse_as_it_was_and_a_rerun_completes(tm
     assert big.exists()
 
 
-def test_recover_puts_back_a_partition_caught_between_the_two_renames_of_a_swap(warehouse, good_file):
+def test_recovery_puts_back_a_partition_a_dead_job_left_between_the_two_renames(warehouse, good_file):
     from zsbr.ingest import IngestConfig, ingest_source
 
     ingest_source(warehouse, IngestConfig("robomimic", str(good_file), "demo"), progress=False)
     final = warehouse.source_dirs("demo")[0]
     files = sorted(p.name for p in final.iterdir())
-    # What _swap leaves if the process dies right after moving the old partition to the trash:
-    trashed = warehouse.root / ".trash" / "interrupted"
-    trashed.mkdir(parents=True)
-    (trashed / "origin.json").write_text(f'{{"final": "{final}"}}')
-    os.rename(final, trashed / "partition")
-    Warehouse(warehouse.root)
+    # What _swap leaves if its job dies right after moving the old partition aside:
+    job = warehouse.root / ".staging" / "host-123-0-deadbeef"
+    replaced = job / "replaced.0"
+    replaced.mkdir(parents=True)
+    (replaced / "origin.json").write_text(json.dumps({"final": str(final)}))
+    os.rename(final, replaced / "partition")
+    lock = job.parent / f"{job.name}.lock"
+    hold = "import sys, time; from filelock import FileLock; lock = FileLock(sys.argv[1]); lock.acquire(); print('held', flush=True); time.sleep(60)"
+    owner = subprocess.Popen([sys.executable, "-c", hold, str(lock)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert owner.stdout.readline() == "held\n"
+        warehouse.prepare_for_writing()  # the owner lives: its staging is not touched
+        assert not final.exists() and (replaced / "partition").is_dir()
+    finally:
+        owner.kill()
+        owner.wait()
+    warehouse.prepare_for_writing()  # the owner is gone: undone
     assert sorted(p.name for p in final.iterdir()) == files
-    assert not any((warehouse.root / ".trash").iterdir())
+    assert not job.exists() and not lock.exists()
+
+
+def test_recovery_undoes_a_format_1_swap_too(warehouse, good_file):
+    from zsbr.ingest import IngestConfig, ingest_source
+
+    ingest_source(warehouse, IngestConfig("robomimic", str(good_file), "demo"), progress=False)
+    final = warehouse.source_dirs("demo")[0]
+    files = sorted(p.name for p in final.iterdir())
+    trashed = warehouse.root / ".trash" / "interrupted"  # where format 1 kept it
+    trashed.mkdir(parents=True)
+    (trashed / "origin.json").write_text(json.dumps({"final": str(final)}))
+    os.rename(final, trashed / "partition")
+    warehouse.prepare_for_writing()
+    assert sorted(p.name for p in final.iterdir()) == files
+    assert not (warehouse.root / ".trash").exists()

@@ -169,3 +169,14 @@ def test_an_unchanged_source_is_skipped_and_a_changed_one_reingested(warehouse, 
     assert not changed.up_to_date and changed.counts["episodes"] == 3
     forced = ingest_source(warehouse, IngestConfig("robomimic", str(path), "demo"), progress=False, force=True)
     assert not forced.up_to_date
+
+
+def test_a_partition_written_before_a_config_field_existed_is_still_up_to_date(warehouse, tmp_path):
+    path = write_robomimic_hdf5(tmp_path / "a.hdf5", num_demos=2, cameras=())
+    ingest(warehouse, path)
+    manifest_path = warehouse.source_dirs("demo")[0] / "_SOURCE.json"
+    manifest = json.loads(manifest_path.read_text())
+    for added_later in ("frames", "camera", "skip_missing_videos"):  # the LeRobot options
+        del manifest["config"][added_later]
+    manifest_path.write_text(json.dumps(manifest))
+    assert ingest(warehouse, path).up_to_date

@@ -101,8 +101,9 @@ def run_embed(warehouse: Warehouse, config: EmbedConfig, builder=build_models, p
         **runs.Ranking.of(detector_key, ranking_prompts).fields(),
     )
     # Two embeds of the same frames with the same models would compute them twice: one waits.
-    models_id = hashlib.sha1(f"{detector_key} {clip_key}".encode()).hexdigest()[:12]
-    with warehouse.named_lock(f"embed-{config.dataset}-{models_id}", f"embedding of {config.dataset!r} with these models"):
+    # (Per detector, not per model pair: two embeds filling boxes of one detector would mix rankings.)
+    detector_id = hashlib.sha1(detector_key.encode()).hexdigest()[:12]
+    with warehouse.named_lock(f"embed-{config.dataset}-{detector_id}", f"embedding of {config.dataset!r} with this detector"):
         plan, counts, extended = _embed(warehouse, config, builder, run, ranking_prompts, progress)
     return EmbedSummary(
         config.dataset, run.camera, run.frames, detector_key, clip_key, detector_tiny or clip_tiny,

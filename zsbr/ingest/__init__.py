@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 
 from tqdm import tqdm
@@ -110,6 +110,9 @@ def _up_to_date(warehouse: Warehouse, config: IngestConfig, source: dict) -> Ing
     if not manifest_path.is_file():
         return None
     manifest = json.loads(manifest_path.read_text())
+    # A field added to IngestConfig since the partition was written counts at its default.
+    defaults = {f.name: f.default for f in fields(IngestConfig) if f.default is not MISSING}
+    manifest["config"] = {**defaults, **manifest.get("config", {})}
     same = all(manifest.get(k) == source[k] for k in ("config", "fingerprint", "source_format"))
     if not same or manifest.get("format_version") != PARTITION_FORMAT_VERSION:
         return None

@@ -18,7 +18,7 @@ from zsbr import schemas
 from zsbr.db import insert, transaction
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.prompts import embed_task_prompts
-from zsbr.retrieve.tasks import Task
+from zsbr.retrieve.tasks import Task, sync_catalog
 from zsbr.warehouse import check_identifier
 
 _EPISODE_SCORES = """
@@ -199,6 +199,7 @@ def retrieve(con, task: Task, config: RetrieveConfig, detector, clip) -> Retriev
         clock.append(time.perf_counter())
         return clock[-1] - clock[-2]
 
+    sync_catalog(con)  # the views read the task's row
     camera = cached_camera(con, config.dataset, detector.model_key, clip.model_key, config.camera or task.camera)
     count_embedded = embed_task_prompts(con, task, detector, clip)
     seconds = {"prompts": lap()}

@@ -113,18 +113,23 @@ def _write(con, tasks: list[Task]) -> None:
 
 
 def sync_catalog(con) -> None:
-    """Make the `tasks` table's catalog rows equal jobs/tasks.toml, in one transaction."""
+    """Make the `tasks` table's catalog rows equal jobs/tasks.toml, in one transaction (writers
+    call it before the views read the table)."""
     tasks = catalog_tasks()
+    _check_clashes(con, tasks)
+    with transaction(con):
+        con.execute("DELETE FROM tasks WHERE origin = 'catalog' AND NOT list_contains($names, name)", {"names": list(tasks)})
+        if tasks:
+            _write(con, list(tasks.values()))
+
+
+def _check_clashes(con, tasks: dict[str, Task]) -> None:
     clashes = [r[0] for r in con.execute("SELECT name FROM tasks WHERE origin = 'user'").fetchall() if r[0] in tasks]
     if clashes:
         raise ZsbrError(
             f"user task(s) {clashes} now share a name with jobs/tasks.toml: `zsbr task remove` them or rename "
             "the catalog entry"
         )
-    with transaction(con):
-        con.execute("DELETE FROM tasks WHERE origin = 'catalog' AND NOT list_contains($names, name)", {"names": list(tasks)})
-        if tasks:
-            _write(con, list(tasks.values()))
 
 
 def _from_row(row: dict) -> Task:
@@ -133,20 +138,20 @@ def _from_row(row: dict) -> Task:
 
 
 def list_tasks(con) -> list[Task]:
-    sync_catalog(con)
-    relation = con.execute("SELECT * FROM tasks ORDER BY origin, name")
+    """The catalog's tasks as jobs/tasks.toml has them now, then the user tasks stored (reads only)."""
+    catalog = catalog_tasks()
+    _check_clashes(con, catalog)
+    relation = con.execute("SELECT * FROM tasks WHERE origin = 'user' ORDER BY name")
     columns = [d[0] for d in relation.description]
-    return [_from_row(dict(zip(columns, values))) for values in relation.fetchall()]
+    users = [_from_row(dict(zip(columns, values))) for values in relation.fetchall()]
+    return [catalog[name] for name in sorted(catalog)] + users
 
 
 def get_task(con, name: str) -> Task:
-    sync_catalog(con)
-    relation = con.execute("SELECT * FROM tasks WHERE name = $name", {"name": name})
-    rows = relation.fetchall()
-    if not rows:
-        known = [r[0] for r in con.execute("SELECT name FROM tasks ORDER BY name").fetchall()]
-        raise ZsbrError(f"no task {name!r} (known: {', '.join(known) or 'none'}; add one with `zsbr task add`)")
-    return _from_row(dict(zip([d[0] for d in relation.description], rows[0])))
+    tasks = {task.name: task for task in list_tasks(con)}
+    if name not in tasks:
+        raise ZsbrError(f"no task {name!r} (known: {', '.join(sorted(tasks)) or 'none'}; add one with `zsbr task add`)")
+    return tasks[name]
 
 
 def add_task(con, task: Task, replace: bool = False) -> None:

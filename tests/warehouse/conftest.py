@@ -1,0 +1,25 @@
+"""Fixtures of the many-jobs tests: source files big enough to be caught mid-job, a poller."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tests.embed.conftest import ingested, tiny_config  # noqa: F401  (fixtures: dataset `demo`, tiny embed configs)
+from tests.fixtures.robomimic import write_robomimic_hdf5
+from tests.processes import Poller
+
+BIG = dict(lengths=[40] * 40, image_size=84, cameras=("agentview", "robot0_eye_in_hand"))
+BIG_COUNTS = {"episodes": 40, "steps": 1600, "frames": 3200}
+
+
+@pytest.fixture(scope="session")
+def big_hdf5(tmp_path_factory) -> Path:
+    """40 episodes x 40 steps x 2 cameras of 84 px: an ingest of ~2 s, long enough to catch."""
+    return write_robomimic_hdf5(tmp_path_factory.mktemp("big") / "big.hdf5", **BIG)
+
+
+@pytest.fixture
+def poller(tmp_path):
+    return lambda warehouse, query: Poller(warehouse, query, tmp_path)
