@@ -9,7 +9,7 @@ INSTALLED := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export TF_CPP_MIN_LOG_LEVEL ?= 2
 
-.PHONY: install system-deps test test-all demo ingest embed models-tiny bench bench-ingest bench-embed bench-retrieve bench-train
+.PHONY: install system-deps test test-all demo ingest embed models-tiny bench bench-ingest bench-embed bench-retrieve bench-train bench-concurrency
 
 install: $(INSTALLED)
 
@@ -24,7 +24,7 @@ $(INSTALLED): pyproject.toml Makefile
 	$(PIP) install torch==2.13.0
 	# robosuite without its mink==0.0.5 pin (mink forces numpy<2); its other deps are in pyproject
 	$(PIP) install --no-deps robosuite==1.5.2
-	$(PIP) install -e '.[test]'
+	$(PIP) install -e '.[test,ray]'
 	touch $@
 
 test: install system-deps
@@ -37,15 +37,16 @@ test-all: install system-deps
 ingest: install
 	$(PY) jobs/ingest.py --config jobs/ingest.toml
 
+# `make embed ENGINE=ray`: every run on a Ray Data actor pool (jobs/embed.toml can say so per run)
 embed: install
-	$(PY) jobs/embed.py --config jobs/embed.toml
+	$(PY) jobs/embed.py --config jobs/embed.toml $(if $(ENGINE),--engine $(ENGINE))
 
 models-tiny: install
 	$(ZSBR) models tiny --out .models/tiny
 
 # Benchmarks: random-weight default-size models measure speed only. The whole set takes about an
 # hour on 2 cores (embed ~30 min); run one with e.g. `make bench-embed`.
-bench: bench-ingest bench-embed bench-retrieve bench-train
+bench: bench-ingest bench-embed bench-retrieve bench-train bench-concurrency
 
 bench-ingest: install
 	$(PY) bench/ingest.py
@@ -58,6 +59,10 @@ bench-retrieve: install
 
 bench-train: install
 	$(PY) bench/train.py --threads 1
+
+bench-concurrency: install
+	$(PY) bench/concurrency.py --models tiny --repeats 2
+	$(PY) bench/concurrency.py --models default --frames 40 --repeats 1
 
 demo: install
 	$(PY) jobs/demo.py

@@ -25,6 +25,7 @@ import threading
 import time
 from pathlib import Path
 
+import duckdb
 import numpy as np
 import pyarrow as pa
 
@@ -158,16 +159,24 @@ def naive_seconds_per_frame() -> tuple[float, str]:
     return DESIGN_NAIVE_SECONDS_PER_FRAME, "DESIGN.md figures (OWL-ViT B/32 0.57 frames/s + CLIP 6.5 crops/s, fp32)"
 
 
-def retrieve_on_own_connection(warehouse: Warehouse, i: int, detector, clip) -> float:
-    """What `zsbr retrieve` does since the warehouse is shared: open for writing, retrieve, close
-    (a new task, so its text encoders run too); the seconds from opening to closed."""
-    task = Task(f"bench_own_{i}", (f"a wooden peg {i}",), (f"a wooden square nut on wooden rod {i}",),
-                (f"a wooden rod {i}",), "bench", "bench", threshold=0.1)
+def retrieve_on_own_connection(warehouse: Warehouse, name: str, detector, clip, old_open: bool) -> float:
+    """What `zsbr retrieve` pays in its own process: open the database, retrieve a new task (its
+    text encoders run too), close; the seconds from opening to closed. `old_open`: the open
+    before the warehouse was shared (every open recreated every view); else today's `db.write`."""
+    task = Task(name, (f"a wooden peg {name}",), (f"a wooden square nut on wooden rod {name}",),
+                (f"a wooden rod {name}",), "bench", "bench", threshold=0.1)
     with db.write(warehouse) as con:
         add_task(con, task)
     began = time.perf_counter()
-    with db.write(warehouse) as con:
+    if old_open:
+        con = duckdb.connect(str(warehouse.db_path))
+        db.create_objects(con, warehouse)
+    else:
+        con = db.open_writer(warehouse)
+    try:
         retrieve(con, task, RetrieveConfig(task.name, DATASET), detector, clip)
+    finally:
+        con.close()
     return time.perf_counter() - began
 
 
@@ -196,12 +205,13 @@ def bench_size(n: int, detector, clip, repeat: int) -> dict:
                 ).fetchall())
                 agree = np.mean([written[f"ep_{j:07d}"] == bool(r) for j, r in enumerate(retrieved)])
                 con.close()
-                own_connection = retrieve_on_own_connection(warehouse, i, detector, clip)
+                old_open = retrieve_on_own_connection(warehouse, f"old_{i}", detector, clip, old_open=True)
+                own_connection = retrieve_on_own_connection(warehouse, f"own_{i}", detector, clip, old_open=False)
                 con = db.connect(warehouse)
                 runs.append({
                     "end_to_end_seconds": summary.seconds["total"], "sql_seconds": summary.seconds["sql"],
                     "write_seconds": summary.seconds["write"], "text_encode_seconds": summary.seconds["prompts"],
-                    "own_connection_seconds": own_connection,
+                    "own_connection_seconds": own_connection, "old_open_seconds": old_open,
                     "floor_seconds": floor, "peak_added_mb": memory.added_mb, "retrieved": summary.count_retrieved,
                     "decisions_agreeing_with_floor": float(agree),
                 })
@@ -215,10 +225,11 @@ def bench_size(n: int, detector, clip, repeat: int) -> dict:
             con.close()
     best = min(runs, key=lambda r: r["end_to_end_seconds"])  # the fastest run, whole
     own = min(r["own_connection_seconds"] for r in runs)
+    old_open = min(r["old_open_seconds"] for r in runs)
     floor = min(r["floor_seconds"] for r in runs)
     return {
         "frames": n, "vectors": n * (BOXES + CROPS + 1), "build_seconds": build_seconds, "runs": runs,
-        "best": best, "floor_seconds": floor, "own_connection_seconds": own,
+        "best": best, "floor_seconds": floor, "own_connection_seconds": own, "old_open_seconds": old_open,
         "end_to_end_over_floor": best["end_to_end_seconds"] / floor,
         "sql_and_write_over_floor": (best["sql_seconds"] + best["write_seconds"]) / floor,
         "peak_added_mb": max(r["peak_added_mb"] for r in runs),
@@ -230,10 +241,11 @@ def bench_size(n: int, detector, clip, repeat: int) -> dict:
 def report(results: list[dict], naive_per_frame: float, naive_source: str) -> str:
     rows = [
         ("end to end, new task (s)", lambda r: f"{r['best']['end_to_end_seconds']:.3f}"),
-        # Side by side, same run: the connection held open (the old path), and the short write
-        # connection that `zsbr retrieve` opens and closes now (opening included).
-        ("  on its own connection (s)", lambda r: f"{r['own_connection_seconds']:.3f}"),
-        ("  own connection / held", lambda r: f"{r['own_connection_seconds'] / r['best']['end_to_end_seconds']:.2f}"),
+        # Side by side, same run, what `zsbr retrieve` pays in its own process (open to closed):
+        # before the warehouse was shared (each open recreated every view) and now (db.write).
+        ("  CLI before: open + views + close (s)", lambda r: f"{r['old_open_seconds']:.3f}"),
+        ("  CLI now: db.write, retrieve, close (s)", lambda r: f"{r['own_connection_seconds']:.3f}"),
+        ("  CLI now / before", lambda r: f"{r['own_connection_seconds'] / r['old_open_seconds']:.2f}"),
         ("  text encoders, 3 prompts (s)", lambda r: f"{r['best']['text_encode_seconds']:.3f}"),
         ("  SQL views (s)", lambda r: f"{r['best']['sql_seconds']:.3f}"),
         ("  write retrievals (s)", lambda r: f"{r['best']['write_seconds']:.3f}"),

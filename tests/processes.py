@@ -9,6 +9,7 @@ import select
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 
 # A reader process: one read-only query in a loop (every `interval` seconds) until the stop file
@@ -57,7 +58,7 @@ class Poller:
     """Context manager: a reader process polling `query` while the block runs."""
 
     def __init__(self, warehouse, query: str, tmp_path: Path, interval: float = 0.05):
-        self.stop = Path(tmp_path) / f"stop-{id(self)}"
+        self.stop = Path(tmp_path) / f"stop-{uuid.uuid4().hex}"
         self.command = [sys.executable, "-c", POLLER, str(warehouse.root), query, str(self.stop), str(interval)]
         self.readings: list[dict] = []
 

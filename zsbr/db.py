@@ -58,24 +58,14 @@ def duckdb_type(typ: pa.DataType) -> str:
     return _DUCKDB_SCALARS[typ]
 
 
-@contextlib.contextmanager
-def read(warehouse: Warehouse):
-    """A read-only connection for the length of the block."""
-    con = open_reader(warehouse)
-    try:
-        yield con
-    finally:
-        con.close()
+def read(warehouse: Warehouse) -> contextlib.closing:
+    """`with db.read(warehouse) as con`: a read-only connection for the length of the block."""
+    return contextlib.closing(open_reader(warehouse))
 
 
-@contextlib.contextmanager
-def write(warehouse: Warehouse):
-    """A read-write connection for the length of the block: keep the block short."""
-    con = open_writer(warehouse)
-    try:
-        yield con
-    finally:
-        con.close()
+def write(warehouse: Warehouse) -> contextlib.closing:
+    """`with db.write(warehouse) as con`: a read-write connection for the block; keep it short."""
+    return contextlib.closing(open_writer(warehouse))
 
 
 def connect(warehouse: Warehouse, read_only: bool = False) -> duckdb.DuckDBPyConnection:
