@@ -7,6 +7,7 @@ split across workers. Each worker builds its own env and policy from the checkpo
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -57,7 +58,16 @@ class EvalJobConfig:
                 return parse_env_meta(Path(self.env_meta).read_text(), self.env_meta)
             except OSError as exc:
                 raise ZsbrError(f"--env-meta {self.env_meta}: {exc}") from exc
-        metas = run_dir.read_json(Path(self.run), run_dir.SELECTION_FILE)["env_metas"]
+        selection = run_dir.read_json(Path(self.run), run_dir.SELECTION_FILE)
+        metas = selection["env_metas"]
+        if not any(_names_env(m) for m in metas):
+            formats = sorted({json.loads(m).get("format") or "unknown" for m in metas})
+            detail = f"env_meta of format {', '.join(formats)}" if formats else "no env_meta"
+            raise ZsbrError(
+                f"run {self.run}: dataset {selection['dataset']!r} has no evaluation environment: its episodes "
+                f"record no simulator env ({detail}), as LeRobot and RLDS sources do not; to roll out in "
+                "robosuite anyway, pass --env-meta FILE (robomimic env_args JSON)"
+            )
         recorded = [parse_env_meta(m, f"run {self.run}") for m in metas]
         parsed = [m for m in recorded if m["env_name"] == self.env_name] if self.env_name else recorded
         if len(parsed) != 1:
@@ -67,6 +77,16 @@ class EvalJobConfig:
                 "choose one with --env-name NAME or pass --env-meta FILE"
             )
         return parsed[0]
+
+
+def _names_env(env_meta: str) -> bool:
+    """Whether an episode's env_meta describes a simulator env (robomimic env_args have env_name);
+    text that is not a JSON object counts as one, for parse_env_meta to refuse by name."""
+    try:
+        meta = json.loads(env_meta)
+    except ValueError:
+        return True
+    return not isinstance(meta, dict) or "env_name" in meta
 
 
 def trial_seed(seed: int, trial: int) -> int:
@@ -148,9 +168,9 @@ def _write_video(path: Path, frames: list[np.ndarray]) -> None:
 def evaluate(job: EvalJobConfig, progress: bool = True) -> dict:
     """Run the trials and write eval/<name>.json in the run directory; returns its content."""
     run = Path(job.run)
+    env_meta = job.resolved_env_meta()  # first: a run without an env is refused before any loading
     ckpt = checkpoint.load(job.checkpoint_path)
     horizon = job.horizon or ckpt.config.eval.horizon
-    env_meta = job.resolved_env_meta()
     name = f"seed{job.seed}_trials{job.trials}_h{horizon}" + (f"_{Path(job.checkpoint).stem}" if job.checkpoint else "")
     eval_dir = run / run_dir.EVAL_DIR
     eval_dir.mkdir(exist_ok=True)

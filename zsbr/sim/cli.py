@@ -36,12 +36,18 @@ def register(subparsers, common) -> None:
     gen.set_defaults(func=run_generate)
 
     ren = subparsers.add_parser(
-        "render", parents=[common], help="render camera frames from a robomimic file's saved states"
+        "render", parents=[common],
+        help="render camera frames from the saved states of a robomimic file or a raw robosuite demo.hdf5",
     )
     ren.add_argument("path", metavar="FILE")
     ren.add_argument("--camera", action="append", default=None, help="camera name (repeatable; default agentview)")
     ren.add_argument("--size", type=int, default=256, help="square image size in pixels")
     ren.add_argument("--frames", default="last", help="last | all | stride:N")
+    ren.add_argument(
+        "--assets", metavar="DIR",
+        help="raw robosuite files: the robosuite/ folder of the version that recorded them, searched first "
+        "for the meshes and textures the recorded model names",
+    )
     ren.set_defaults(func=run_render)
 
 
@@ -71,5 +77,6 @@ def run_generate(args) -> int:
 def run_render(args) -> int:
     from zsbr.sim.render import RenderConfig, render_file
 
-    print(render_file(RenderConfig(args.path, tuple(args.camera or ["agentview"]), args.size, args.frames)))
+    config = RenderConfig(args.path, tuple(args.camera or ["agentview"]), args.size, args.frames, args.assets)
+    print(render_file(config))
     return 0

@@ -1,10 +1,12 @@
-"""The render job: camera frames rendered from a robomimic file's saved sim states, written back.
+"""The render job: camera frames rendered from a file's saved sim states, written back.
 
-For each demo: load its `model_file` into the env (only when it differs from the last one
-loaded), then for each chosen step set the flattened state, forward the sim and render each
-camera, upright. `--frames all` writes `obs/<camera>_image` (T, H, W, 3), as robomimic stores
-images; `last` and `stride:N` write only the chosen frames to `frames/<camera>_image`
-(n, H, W, 3) with `frames/<camera>_step_index` (n,), which zsbr's ingest reads as frames rows.
+A robomimic file (`data.attrs['env_args']`) is rendered in the env those args build; a raw
+robosuite demo.hdf5 (`data.attrs['env']`) in its recorded model alone (zsbr.sim.recorded). For
+each demo: load its `model_file` (only when it differs from the last one loaded), then for each
+chosen step set the flattened state, forward the sim and render each camera, upright.
+`--frames all` writes `obs/<camera>_image` (T, H, W, 3), as robomimic stores images; `last` and
+`stride:N` write only the chosen frames to `frames/<camera>_image` (n, H, W, 3) with
+`frames/<camera>_step_index` (n,), which zsbr's ingest reads as frames rows.
 Rendering a camera replaces whatever frames of that camera the file held, in either layout.
 The file is rewritten through a temporary copy, so a failed render leaves it as it was.
 """
@@ -15,6 +17,7 @@ import json
 import os
 import re
 import shutil
+import stat
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -24,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from zsbr.errors import ZsbrError
-from zsbr.sim import envs
+from zsbr.sim import envs, recorded
 
 RENDER_ATTR = "zsbr_render_config"
 _FRAMES = re.compile(r"^(last|all|stride:([1-9][0-9]*))$")
@@ -36,6 +39,7 @@ class RenderConfig:
     cameras: tuple[str, ...] = ("agentview",)
     size: int = 256
     frames: str = "last"  # last | all | stride:N (steps 0, N, 2N, ... and always the last)
+    assets: str | None = None  # raw robosuite files: a robosuite/ folder searched first for recorded assets
 
     def __post_init__(self):
         if not _FRAMES.match(self.frames):
@@ -45,6 +49,8 @@ class RenderConfig:
         if not self.cameras:
             raise ZsbrError("render: name at least one --camera")
         object.__setattr__(self, "cameras", tuple(self.cameras))
+        if self.assets is not None and not Path(self.assets).is_dir():
+            raise ZsbrError(f"--assets {self.assets}: no such folder")
 
     def steps(self, num_steps: int) -> np.ndarray:
         if self.frames == "last":
@@ -77,10 +83,12 @@ class RenderSummary:
     demos: int = 0
     frames: int = 0
     seconds: float = 0.0
+    note: str = ""  # what the frames could not take as recorded (raw robosuite assets stood in for)
 
     def __str__(self) -> str:
         rate = self.frames / self.seconds if self.seconds else 0.0
-        return f"rendered {self.frames} frames of {self.demos} demos into {self.path} ({self.seconds:.1f} s, {rate:.1f} frames/s)"
+        text = f"rendered {self.frames} frames of {self.demos} demos into {self.path} ({self.seconds:.1f} s, {rate:.1f} frames/s)"
+        return text + (f"\n  note: {self.note}" if self.note else "")
 
 
 def _demos(data: h5py.Group) -> list[str]:
@@ -98,34 +106,95 @@ def _replace(group: h5py.Group, name: str, values: np.ndarray) -> None:
     group.create_dataset(name, data=values)
 
 
+class _EnvScenes:
+    """robomimic files: one env built from env_args; each demo's model_file is loaded into it."""
+
+    def __init__(self, data: h5py.Group):
+        self.env = envs.make_env(json.loads(data.attrs["env_args"]), offscreen=True, camera_obs=False)
+        self._loaded = None
+        self.note = ""
+
+    def scene(self, name: str, demo: h5py.Group):
+        if demo.attrs["model_file"] != self._loaded:
+            self._loaded = demo.attrs["model_file"]
+            envs.load_model(self.env, self._loaded)
+        return self.env
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class _RecordedScenes:
+    """Raw robosuite files: each demo's recorded model compiled as it is, its assets made local."""
+
+    def __init__(self, path: Path, data: h5py.Group, assets: str | None):
+        recorded.env_name(path, data)
+        self.path = path
+        self.assets = recorded.AssetMap(recorded.installed_robosuite(), Path(assets) if assets else None)
+        self._xml = None
+        self._scene = None
+
+    @property
+    def note(self) -> str:
+        return self.assets.summary()
+
+    def scene(self, name: str, demo: h5py.Group):
+        where = f"{self.path}: {name}"
+        xml, base = recorded.model_xml(self.path, demo, where)
+        xml = recorded.localize(xml, self.assets, base, where)
+        if xml != self._xml:
+            self.close()
+            self._scene, self._xml = recorded.RecordedScene(xml, where), xml
+        self._scene.check_states(demo["states"].shape[-1], where)
+        return self._scene
+
+    def close(self) -> None:
+        if self._scene is not None:
+            self._scene.close()
+            self._scene, self._xml = None, None
+
+
+def _scenes(path: Path, file: h5py.File, assets: str | None):
+    data = file.get("data")
+    if not isinstance(data, h5py.Group) or not ("env_args" in data.attrs or "env" in data.attrs):
+        raise ZsbrError(f"{path}: neither a robomimic file (data.attrs['env_args']) nor a raw robosuite "
+                        "demo.hdf5 (data.attrs['env'])")
+    if recorded.is_raw_robosuite(data):
+        return _RecordedScenes(path, data, assets)
+    if assets is not None:
+        raise ZsbrError(f"{path}: --assets applies to raw robosuite demo.hdf5 files, not robomimic files")
+    return _EnvScenes(data)
+
+
 def render_file(config: RenderConfig, progress: bool = True) -> RenderSummary:
     path = Path(config.path)
     if not path.is_file():
         raise ZsbrError(f"{path}: no such file")
+    if not path.stat().st_mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH):  # root may write it anyway
+        raise ZsbrError(f"{path}: the file is read-only; render a writable copy")
     started = time.perf_counter()
     tmp_path = path.with_name(f".{path.name}.render.tmp")
-    shutil.copyfile(path, tmp_path)
+    try:
+        shutil.copy(path, tmp_path)  # content and mode: the rewritten file keeps its permissions
+    except OSError as exc:
+        raise ZsbrError(f"{path}: cannot write its temporary copy beside it ({exc}); render a writable copy") from exc
     summary = RenderSummary(str(path))
     try:
         with h5py.File(tmp_path, "r+") as file:
-            if "data" not in file or "env_args" not in file["data"].attrs:
-                raise ZsbrError(f"{path}: not a robomimic file (no data.attrs['env_args'])")
+            scenes = _scenes(path, file, config.assets)
             data = file["data"]
-            env = envs.make_env(json.loads(data.attrs["env_args"]), offscreen=True, camera_obs=False)
             try:
-                loaded = None
                 for name in tqdm(_demos(data), desc=f"render {path.name}", disable=not progress):
                     demo = data[name]
                     if "states" not in demo or "model_file" not in demo.attrs:
                         raise ZsbrError(f"{path}: {name} has no states or model_file to render from")
-                    if demo.attrs["model_file"] != loaded:
-                        loaded = demo.attrs["model_file"]
-                        envs.load_model(env, loaded)
-                    summary.frames += _render_demo(env, demo, config)
+                    summary.frames += _render_demo(scenes.scene(name, demo), demo, config)
                     summary.demos += 1
             finally:
-                env.close()
-            data.attrs[RENDER_ATTR] = json.dumps(asdict(config), sort_keys=True)
+                scenes.close()
+            summary.note = scenes.note
+            record = {**asdict(config), "note": summary.note}
+            data.attrs[RENDER_ATTR] = json.dumps(record, sort_keys=True)
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)

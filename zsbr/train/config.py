@@ -30,7 +30,9 @@ def _require(condition: bool, message: str) -> None:
 
 @dataclass(frozen=True)
 class DataConfig:
-    # robomimic's low-dim keys; each is a steps column obs_<key> and a robosuite observation <key>
+    # robomimic's low-dim keys; each is a steps column obs_<key> and a robosuite observation <key>.
+    # Other sources' keys are named at ingest: LeRobot's observation.state is "state", RLDS's
+    # observation/present/xyz is "present_xyz"
     obs_keys: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
     # frames cameras fed to the policy as images (robosuite observation <camera>_image); each needs a
     # frame at every step (ingest obs/<camera>_image: zsbr generate --camera-obs or zsbr render --frames all)

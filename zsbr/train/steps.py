@@ -73,7 +73,8 @@ class StepsReader:
         missing = [k for k in self.obs_keys if OBS_PREFIX + k not in names]
         if missing:
             available = sorted(n[len(OBS_PREFIX):] for n in names if n.startswith(OBS_PREFIX))
-            raise ZsbrError(f"dataset {dataset!r} has no observation(s) {missing} (its obs keys: {available})")
+            raise ZsbrError(f"dataset {dataset!r} has no observation(s) {missing} (its obs keys: {available}); "
+                            "choose them with [data] obs_keys in a --config file")
         self._columns = ["episode_id", "step_index", "action"] + [OBS_PREFIX + k for k in self.obs_keys]
         if cameras:
             stored = self._frames.to_table(columns=["camera"], filter=pads.field("dataset") == dataset)
