@@ -13,16 +13,8 @@ import pyarrow.dataset as pads
 
 from zsbr import db
 from zsbr.errors import ZsbrError
+from zsbr.retrieve.decisions import TINY_WARNING, read_decisions
 from zsbr.warehouse import Warehouse
-
-RETRIEVED_SQL = """
-SELECT r.episode_id, r.retrieved, r.detector_key, r.clip_key,
-       coalesce(d.is_tiny_random, false) OR coalesce(c.is_tiny_random, false) AS is_tiny_random
-FROM retrievals AS r
-LEFT JOIN models AS d ON d.model_key = r.detector_key
-LEFT JOIN models AS c ON c.model_key = r.clip_key
-WHERE r.task = $task AND r.dataset = $dataset
-"""
 
 
 @dataclass
@@ -81,21 +73,11 @@ def dataset_episodes(warehouse: Warehouse, dataset: str) -> list[dict]:
     return table.to_pylist()
 
 
-TINY_WARNING = "retrieved with TINY RANDOM-WEIGHT models: the selection is meaningless"
-
-
 def retrieval_decisions(warehouse: Warehouse, task: str, dataset: str) -> tuple[dict[str, bool], dict]:
     """episode_id -> retrieved, and the models that decided (detector_key, clip_key, is_tiny_random)."""
     with db.read(warehouse) as con:
-        rows = con.execute(RETRIEVED_SQL, {"task": task, "dataset": dataset}).fetchall()
-    if not rows:
-        raise ZsbrError(f"no retrievals for task {task!r} on dataset {dataset!r}: run the retrieval first")
-    models = {row[2:] for row in rows}
-    if len(models) != 1:
-        raise ZsbrError(f"retrievals for task {task!r} on dataset {dataset!r} mix {len(models)} model pairs: "
-                        "rerun the retrieval")
-    detector_key, clip_key, tiny = models.pop()
-    return {row[0]: row[1] for row in rows}, {"detector_key": detector_key, "clip_key": clip_key, "is_tiny_random": tiny}
+        decisions = read_decisions(con, task, dataset)
+    return decisions.retrieved(), decisions.models()
 
 
 def select(warehouse: Warehouse, dataset: str, selection: str, task: str | None = None) -> Selection:

@@ -1,0 +1,44 @@
+"""`zsbr export`'s settings: which retrieval, in which format, to where; validated on construction."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from zsbr.errors import ZsbrError
+from zsbr.warehouse import check_identifier
+
+FORMATS = ("robomimic", "episodes", "parquet")
+EPISODES_SUFFIXES = (".json", ".csv")
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    task: str
+    dataset: str
+    to: str  # robomimic (the source HDF5 with filter keys) | episodes (JSON / CSV) | parquet
+    out: str | None = None  # the file to write; none with --in-place
+    source: str | None = None  # robomimic: the source HDF5 where it is not at its ingested path
+    in_place: bool = False  # robomimic: add the filter keys to the source file itself
+
+    def __post_init__(self):
+        check_identifier(self.task, "task name")
+        check_identifier(self.dataset, "dataset name")
+        if self.to not in FORMATS:
+            raise ZsbrError(f"--to {self.to!r}: expected one of {', '.join(FORMATS)}")
+        if self.to != "robomimic" and (self.source or self.in_place):
+            raise ZsbrError(f"--source and --in-place go with --to robomimic only, not --to {self.to}")
+        if self.in_place and self.out:
+            raise ZsbrError(f"--in-place writes into the source file: leave out the output path {self.out}")
+        if not self.in_place and not self.out:
+            hint = " (or --in-place)" if self.to == "robomimic" else ""
+            raise ZsbrError(f"--to {self.to} needs an output file{hint}")
+        if self.to == "episodes" and Path(self.out).suffix.lower() not in EPISODES_SUFFIXES:
+            raise ZsbrError(f"--to episodes writes .json or .csv, not {self.out}")
+        if self.out and Path(self.out).is_dir():
+            raise ZsbrError(f"{self.out} is a directory: name the file to write")
+
+    @property
+    def mask_key(self) -> str:
+        """robomimic filter key of the retrieved demos; `<mask_key>_failure` holds the rest."""
+        return f"zsbr_{self.task}"
