@@ -1,6 +1,6 @@
 """Batch embed job: the embedding cache for every run listed in a jobs config (default jobs/embed.toml).
 
-    .venv/bin/python jobs/embed.py [--config jobs/embed.toml] [--warehouse DIR]
+    .venv/bin/python jobs/embed.py [--config jobs/embed.toml] [--warehouse DIR] [--engine local|ray]
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from zsbr.embed import EmbedConfig, run_embed
+from zsbr.embed.config import ENGINES
 from zsbr.errors import ZsbrError
 from zsbr.jobs_config import load_entries
 from zsbr.models import identify
@@ -32,7 +33,7 @@ def with_fallback(config: EmbedConfig, fallback: str) -> EmbedConfig:
     for field, kind in (("detector", "detector"), ("clip", "clip")):
         name = getattr(config, field)
         try:
-            identify(name, kind, config.dtype)
+            identify(name, kind)  # can it be loaded here (the key's dtype does not matter)
         except ZsbrError as exc:
             if not fallback or Path(name).expanduser().exists():
                 raise
@@ -49,9 +50,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
     parser.add_argument("--warehouse", default=None)
+    parser.add_argument("--engine", choices=ENGINES, default=None, help="overrides every run's engine (`make embed ENGINE=ray`)")
     args = parser.parse_args(argv)
     try:
         configs, fallback = load_runs(args.config)
+        if args.engine:
+            configs = [replace(config, engine=args.engine) for config in configs]
         warehouse = Warehouse(args.warehouse)
         for config in configs:
             print(run_embed(warehouse, with_fallback(config, fallback)), flush=True)

@@ -92,7 +92,7 @@ def test_wrong_family_is_refused(tiny_models):
 
 def test_bad_dtype_and_device_are_refused(tiny_models):
     with pytest.raises(ZsbrError, match="dtype"):
-        load_clip(tiny_models["clip"], dtype="fp16")
+        load_clip(tiny_models["clip"], dtype="fp8")  # (fp16 is a dtype: for GPUs without bf16)
     with pytest.raises(ZsbrError, match="device"):
         load_clip(tiny_models["clip"], device="tpu")
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from zsbr.cli import config_fields
-from zsbr.embed.config import DEFAULT_CLIP, DEFAULT_DETECTOR, EmbedConfig
+from zsbr.embed.config import DEFAULT_BATCH_SIZE, DEFAULT_CLIP, DEFAULT_DETECTOR, ENGINES, EmbedConfig
 from zsbr.errors import ZsbrError
 from zsbr.warehouse import Warehouse, check_identifier
 
@@ -15,12 +17,27 @@ def register(subparsers, common) -> None:
     parser.add_argument("--camera", default=None, help="camera to embed (default: the dataset's only camera)")
     parser.add_argument("--detector", default=DEFAULT_DETECTOR, help="OWL-ViT / OWLv2 hub name or directory")
     parser.add_argument("--clip", default=DEFAULT_CLIP, help="CLIP hub name or directory")
-    parser.add_argument("--dtype", choices=("fp32", "bf16"), default="fp32")
+    parser.add_argument(
+        "--dtype", choices=("auto", "fp32", "bf16", "fp16"), default=_default("dtype"),
+        help="auto (default): bf16 on a GPU or a CPU with AMX / AVX512-BF16, else fp32",
+    )
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     parser.add_argument("--top-k", type=int, default=32, help="candidate boxes cached per frame (default 32)")
     parser.add_argument("--k-crop", type=int, default=8, help="best boxes whose crops are embedded (default 8)")
     parser.add_argument("--all-patches", action="store_true", help="cache every patch as a candidate box")
-    parser.add_argument("--batch-size", type=int, default=8, help="frames per batch and per commit (default 8)")
+    parser.add_argument(
+        "--batch-size", type=int, default=None, help="frames per batch and per commit (default 8 on a CPU, 64 on a GPU)"
+    )
+    parser.add_argument("--engine", choices=ENGINES, default=_default("engine"), help="local (default) | ray: a Ray Data actor pool")
+    parser.add_argument("--address", default=None, help="ray: the cluster to join, e.g. ray://head:10001 (default: a local one)")
+    parser.add_argument("--workers", type=int, default=None, help="ray: actors, one model copy each (default: one per GPU share or CPU)")
+    parser.add_argument(
+        "--gpus-per-worker", type=float, default=_default("gpus_per_worker"), help="ray: GPUs per actor, fractional allowed"
+    )
+    parser.add_argument(
+        "--cpus-per-worker", type=float, default=_default("cpus_per_worker"),
+        help=f"ray: CPUs per actor (default {_default('cpus_per_worker')}: leaves CPUs to Ray Data's read tasks)",
+    )
     parser.add_argument(
         "--fill-missing-crops",
         action="store_true",
@@ -28,6 +45,11 @@ def register(subparsers, common) -> None:
     )
     parser.add_argument("--task", help="with --fill-missing-crops: the task whose missing crops to fill")
     parser.set_defaults(func=run)
+
+
+def _default(name: str):
+    """EmbedConfig's default of a field: defaults live in the config alone."""
+    return {f.name: f.default for f in dataclasses.fields(EmbedConfig)}[name]
 
 
 def run(args) -> int:
@@ -58,5 +80,6 @@ def _fill(warehouse: Warehouse, args) -> int:
         params["dataset"] = args.dataset
     with db.read(warehouse) as con:
         requests = con.sql(query, params=params).to_arrow_table()
-    print(fill_missing_crops(warehouse, requests, device=args.device, batch_size=args.batch_size))
+    batch_size = args.batch_size or DEFAULT_BATCH_SIZE[args.device]
+    print(fill_missing_crops(warehouse, requests, device=args.device, batch_size=batch_size))
     return 0

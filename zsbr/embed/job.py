@@ -4,7 +4,9 @@ Plan what is missing for (dataset, camera, frame rule, detector key, CLIP key, b
 if anything is, build the models and run reader -> mapper -> writer over it. A second run with
 the same settings plans nothing and loads no model; a larger --top-k or --all-patches adds the
 missing ranks to the cached frames. Each run's settings and counts are recorded in the
-`embed_runs` table (zsbr.embed.runs).
+`embed_runs` table (zsbr.embed.runs). `--dtype auto` is resolved once, first: the model keys
+carry the dtype. Engines: `local` (this process, runner.py) or `ray` (ray_engine.py: the same
+plan, mapper and writer, the mapper in a Ray Data actor pool).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from __future__ import annotations
 import hashlib
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from zsbr import catalog, db
 from zsbr.embed import runs
@@ -22,7 +24,7 @@ from zsbr.embed.mapper import CACHE_TABLES, EmbedMapper
 from zsbr.embed.reader import plan_embed
 from zsbr.embed.runner import drive
 from zsbr.errors import ZsbrError
-from zsbr.models import identify, load_clip, load_detector, register
+from zsbr.models import choose_dtype, identify, load_clip, load_detector, register
 from zsbr.warehouse import Warehouse
 
 TINY_WARNING = "WARNING: tiny random-weight models: every score made from this cache is meaningless"
@@ -44,6 +46,13 @@ class EmbedSummary:
     all_patches: bool = False
     extended: dict = field(default_factory=dict)  # boxes a frame had -> frames that got the missing ranks
     run_id: str = ""  # embed_runs.run_id
+    dtype: str = ""  # the dtype the models ran in, and why (auto's choice)
+    engine: str = "local"
+    engine_report: object = None  # ray: a RayReport (per worker, where the time went); local: None
+
+    @property
+    def engine_lines(self) -> list[str]:
+        return self.engine_report.lines() if self.engine_report is not None else []
 
     def __str__(self) -> str:
         rate = self.count_planned / self.seconds if self.seconds else 0.0
@@ -62,6 +71,8 @@ class EmbedSummary:
             f"  wrote {c.get('boxes', 0)} boxes, {c.get('crops', 0)} crops, {c.get('frame_embeds', 0)} frame embeds",
             f"  detector {self.detector_key}",
             f"  clip     {self.clip_key}",
+            f"  dtype    {self.dtype}; engine {self.engine}",
+            *self.engine_lines,
         ]
         if self.is_tiny_random:
             lines.append(TINY_WARNING)
@@ -89,8 +100,14 @@ def build_models(config: EmbedConfig, need_detector: bool):
 
 
 def run_embed(warehouse: Warehouse, config: EmbedConfig, builder=build_models, progress: bool = True) -> EmbedSummary:
-    """Cache everything the config asks for that is not cached yet."""
+    """Cache everything the config asks for that is not cached yet.
+
+    `builder(config, need_detector) -> (detector or None, clip)` builds the models; with the ray
+    engine it runs in each actor (so it must pickle: a module-level function).
+    """
     started = time.perf_counter()
+    dtype = choose_dtype(config.dtype, config.device)
+    config = replace(config, dtype=dtype.dtype)  # from here on every key and model has this dtype
     detector_key, detector_tiny = identify(config.detector, "detector", config.dtype)
     clip_key, clip_tiny = identify(config.clip, "clip", config.dtype)
     ranking_prompts = catalog.detection_prompts_for_ranking()
@@ -104,17 +121,19 @@ def run_embed(warehouse: Warehouse, config: EmbedConfig, builder=build_models, p
     # (Per detector, not per model pair: two embeds filling boxes of one detector would mix rankings.)
     detector_id = hashlib.sha1(detector_key.encode()).hexdigest()[:12]
     with warehouse.named_lock(f"embed-{config.dataset}-{detector_id}", f"embedding of {config.dataset!r} with this detector"):
-        plan, counts, extended = _embed(warehouse, config, builder, run, ranking_prompts, progress)
+        plan, counts, extended, engine_report = _embed(warehouse, config, builder, run, ranking_prompts, progress)
     return EmbedSummary(
         config.dataset, run.camera, run.frames, detector_key, clip_key, detector_tiny or clip_tiny,
         run.count_selected, plan.num_rows, counts, time.perf_counter() - started,
         boxes_per_frame=run.boxes_per_frame, all_patches=config.all_patches, extended=dict(extended), run_id=run.run_id,
+        dtype=str(dtype), engine=config.engine, engine_report=engine_report,
     )
 
 
 def _embed(warehouse: Warehouse, config: EmbedConfig, builder, run: runs.EmbedRun, ranking_prompts, progress: bool):
     """Plan (a read), build the models only if there is work, then compute and commit as it goes.
-    Returns the plan, the rows written per table and {boxes a frame had: frames extended}.
+    Returns the plan, the rows written per table, {boxes a frame had: frames extended} and the
+    engine's report (None for the local engine or when nothing was planned).
 
     The run is recorded as started in the write that registers the models (before any cache row
     is committed) and as done or failed at the end.
@@ -134,14 +153,10 @@ def _embed(warehouse: Warehouse, config: EmbedConfig, builder, run: runs.EmbedRu
         recorded, run.ranked_by, config.dataset, camera, run.detector_key, len(cached), min(cached, default=0)
     )
     counts = dict.fromkeys(CACHE_TABLES, 0)
+    report = None
     if plan.num_rows:
-        detector, clip = builder(config, run.count_box_frames > 0)
-        with db.write(warehouse) as con, db.transaction(con):
-            register(con, *[m for m in (detector, clip) if m is not None])
-            runs.record(con, run)
-        mapper = EmbedMapper(
-            clip,
-            detector,
+        need_detector = run.count_box_frames > 0
+        mapper_args = dict(
             detector_key=run.detector_key,
             top_k=config.top_k,
             k_crop=config.k_crop,
@@ -149,14 +164,32 @@ def _embed(warehouse: Warehouse, config: EmbedConfig, builder, run: runs.EmbedRu
             ranking_prompts=ranking_prompts,
             verify_cached_ranks=verify,
         )
+        # ray: the actors build their own models; the driver's CPU copies only give the models' rows
+        detector, clip = builder(config, need_detector) if config.engine == "local" else models_on_cpu(config, need_detector)
+        with db.write(warehouse) as con, db.transaction(con):
+            register(con, *[m for m in (detector, clip) if m is not None])
+            runs.record(con, run)
+        desc = f"embed {config.dataset}"
         try:
-            counts = drive(warehouse, plan, mapper, config.batch_size, f"embed {config.dataset}", progress)
+            if config.engine == "ray":
+                from zsbr.embed.ray_engine import drive_ray
+
+                del detector, clip
+                counts, report = drive_ray(warehouse, plan, config, builder, need_detector, mapper_args, desc, progress)
+            else:
+                counts = drive(warehouse, plan, EmbedMapper(clip, detector, **mapper_args), config.batch_size, desc, progress)
         except BaseException:
             _record_quietly(warehouse, run.finish("failed"))
             raise
     with db.write(warehouse) as con:
         runs.record(con, run.finish("done", counts))
-    return plan, counts, Counter(cached)
+    return plan, counts, Counter(cached), report
+
+
+def models_on_cpu(config: EmbedConfig, need_detector: bool):
+    """The run's models on this process's CPU (a Ray driver may have no GPU), for their `models` rows."""
+    detector = load_detector(config.detector, config.dtype) if need_detector else None
+    return detector, load_clip(config.clip, config.dtype)
 
 
 def _record_quietly(warehouse: Warehouse, run: runs.EmbedRun) -> None:

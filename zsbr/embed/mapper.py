@@ -19,7 +19,7 @@ from zsbr.ingest.episode import float_lists
 
 CACHE_TABLES = ("boxes", "crops", "frame_embeds")
 # How far (relative to the frame's largest score) rounding may reorder candidates between runs.
-RANK_TOLERANCE = {"fp32": 1e-4, "bf16": 5e-2}
+RANK_TOLERANCE = {"fp32": 1e-4, "bf16": 5e-2, "fp16": 1e-2}
 
 
 @dataclass

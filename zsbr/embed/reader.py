@@ -131,32 +131,14 @@ def read_batches(warehouse, plan: pa.Table, batch_size: int) -> Iterator[list[Wo
     Reads the source Parquet files through a connection of its own that holds no lock on the
     warehouse database, so commits and other jobs' reads go on while this streams.
     """
-    from PIL import Image
-
     from zsbr import db
 
     cursor = db.sources(warehouse)
-    cursor.register("embed_plan", plan)
-    sql = f"""
-        SELECT p.*, f.image
-        FROM embed_plan AS p
-        JOIN frames AS f ON {_on('f', 'p')}
-    """
     try:
         batch: list[WorkFrame] = []
-        for record_batch in cursor.sql(sql).to_arrow_reader(batch_size):
+        for record_batch in planned_frames(cursor, plan, batch_size):
             for row in record_batch.to_pylist():
-                batch.append(
-                    WorkFrame(
-                        key=tuple(row[k] for k in FRAME_KEY),
-                        image=Image.open(io.BytesIO(row["image"])).convert("RGB"),
-                        needs_boxes=row["needs_boxes"],
-                        needs_frame_embed=row["needs_frame_embed"],
-                        crop_ranks=row["crop_ranks"],
-                        crop_boxes=row["crop_boxes"],
-                        cached_patches=row.get("cached_patches") or [],
-                    )
-                )
+                batch.append(work_frame(row))
                 if len(batch) == batch_size:
                     yield batch
                     batch = []
@@ -164,3 +146,32 @@ def read_batches(warehouse, plan: pa.Table, batch_size: int) -> Iterator[list[Wo
             yield batch
     finally:
         cursor.close()
+
+
+def planned_frames(cursor, plan: pa.Table, batch_size: int) -> Iterator[pa.RecordBatch]:
+    """The plan's rows with their frame's encoded `image`, on a `db.sources` connection.
+
+    The Ray engine's read tasks call it on slices of the plan (the images are decoded in the actors).
+    """
+    cursor.register("embed_plan", plan)
+    sql = f"""
+        SELECT p.*, f.image
+        FROM embed_plan AS p
+        JOIN frames AS f ON {_on('f', 'p')}
+    """
+    yield from cursor.sql(sql).to_arrow_reader(batch_size)
+
+
+def work_frame(row: dict) -> WorkFrame:
+    """A row of `planned_frames` (as a dict) -> a WorkFrame with its image decoded."""
+    from PIL import Image
+
+    return WorkFrame(
+        key=tuple(row[k] for k in FRAME_KEY),
+        image=Image.open(io.BytesIO(row["image"])).convert("RGB"),
+        needs_boxes=row["needs_boxes"],
+        needs_frame_embed=row["needs_frame_embed"],
+        crop_ranks=row["crop_ranks"],
+        crop_boxes=row["crop_boxes"],
+        cached_patches=row.get("cached_patches") or [],
+    )

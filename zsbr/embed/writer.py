@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 
 import pyarrow as pa
 
@@ -33,6 +34,7 @@ class CacheWriter:
         self.on_commit = on_commit
         self.counts = {name: 0 for name in CACHE_TABLES}
         self.count_commits = 0
+        self.seconds_commit = 0.0  # spent in commits (the committer thread's time)
         self._queue: queue.Queue = queue.Queue(maxsize=MAX_QUEUED_BATCHES)
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._commit_loop, name="zsbr-commit", daemon=True)
@@ -77,8 +79,10 @@ class CacheWriter:
             if parts:
                 tables[name] = pa.concat_tables(parts)
         if tables:
+            started = time.perf_counter()
             with db.write(self.warehouse) as con, db.transaction(con):
                 inserted = {name: db.insert(con, name, t, "ON CONFLICT DO NOTHING") for name, t in tables.items()}
+            self.seconds_commit += time.perf_counter() - started
             for name, count in inserted.items():
                 self.counts[name] += count
             self.count_commits += 1

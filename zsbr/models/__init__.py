@@ -14,10 +14,13 @@ Public API (the retrieval side calls the text functions; embed calls the image o
         .embed_images(pil_images)       [n, D] float32, L2-normalised (CLIP image_embeds)
     model_key(name_or_path, kind, dtype="fp32")  the key a load would give, without loading
     identify(name_or_path, kind, dtype="fp32")   (model_key, is_tiny_random), without loading
+    model_keys(name_or_path, kind)      {dtype: model_key} for every dtype, without loading
+    choose_dtype(dtype, device)         "auto" -> the dtype to run in, and why (DtypeChoice)
     register(con, *models)              upsert their rows into the `models` table
     write_tiny_models(out)              tiny random CLIP / OWL-ViT / OWLv2 for offline use
 
-dtype is "fp32" or "bf16", device "cpu" or "cuda". A hub name that cannot be loaded (no network,
+dtype is "fp32", "bf16" or "fp16" (GPUs only), device "cpu" or "cuda"; jobs take "auto" and
+resolve it once with choose_dtype before any key is made. A hub name that cannot be loaded (no network,
 not in the cache) raises ZsbrError saying how to pass a local directory instead.
 """
 
@@ -27,7 +30,7 @@ from typing import NamedTuple
 
 from zsbr.models.clip import Clip
 from zsbr.models.detector import Candidates, Detector
-from zsbr.models.loading import resolve
+from zsbr.models.loading import DTYPES, DtypeChoice, choose_dtype, resolve
 from zsbr.models.registry import register
 from zsbr.models.tiny import write_tiny_models
 
@@ -56,4 +59,15 @@ def model_key(name_or_path: str, kind: str, dtype: str = "fp32") -> str:
     return identify(name_or_path, kind, dtype).model_key
 
 
-__all__ = ["Candidates", "Clip", "Detector", "load_clip", "identify", "load_detector", "model_key", "register", "write_tiny_models"]
+def model_keys(name_or_path: str, kind: str) -> dict[str, str]:
+    """{dtype: model_key} of `name_or_path` as `kind` in every dtype (its weights hashed once)."""
+    families = {"detector": Detector.families, "clip": Clip.families}[kind]
+    files = resolve(name_or_path)
+    family = files.model_type(families)
+    return {dtype: files.model_key(family, dtype) for dtype in DTYPES}
+
+
+__all__ = [
+    "Candidates", "Clip", "Detector", "DtypeChoice", "choose_dtype", "load_clip", "identify", "load_detector", "model_key",
+    "model_keys", "register", "write_tiny_models",
+]

@@ -45,8 +45,10 @@ class LoadedModel:
 
     def pixel_values(self, images):
         """The processor's input tensor for PIL images, on the model's device and dtype."""
-        batch = self.processor.image_processor(images=images, return_tensors="pt")
-        return batch["pixel_values"].to(self.device, torch_dtype(self.dtype))
+        pixels = self.processor.image_processor(images=images, return_tensors="pt")["pixel_values"]
+        if self.device == "cuda":  # page-locked host memory: the copy to the GPU runs asynchronously
+            return pixels.pin_memory().to(self.device, torch_dtype(self.dtype), non_blocking=True)
+        return pixels.to(self.device, torch_dtype(self.dtype))
 
     def models_row(self) -> dict:
         """This model's row of the `models` table (schemas/models.json)."""

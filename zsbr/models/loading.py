@@ -10,14 +10,18 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from zsbr.errors import ZsbrError
 from zsbr.models.tiny import TINY_MARKER
 
-DTYPES = ("fp32", "bf16")
+DTYPES = ("fp32", "bf16", "fp16")  # fp16: for GPUs without bf16 (embed refuses it on a CPU)
+AUTO = "auto"  # --dtype auto: see choose_dtype
 DEVICES = ("cpu", "cuda")
+CPU_BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of CPUs that run bf16 fast
+AUTO_DTYPE_ENV_VAR = "ZSBR_AUTO_DTYPE"  # what `auto` resolves to, whatever the hardware
 _WEIGHT_PATTERNS = ("*.safetensors", "pytorch_model*.bin")
 _HUB_PATTERNS = ["*.json", "*.txt", *_WEIGHT_PATTERNS]
 
@@ -46,22 +50,85 @@ class ModelFiles:
         return f"{family}:{name}:{self.weights_sha256[:12]}:{dtype}"
 
 
-def check_dtype_device(dtype: str, device: str) -> None:
-    if dtype not in DTYPES:
-        raise ZsbrError(f"dtype {dtype!r}: expected one of {DTYPES}")
+def check_dtype_device(dtype: str, device: str, auto: bool = False, here: bool = True) -> None:
+    """`auto`: accept "auto" (not resolved yet); `here`: a cuda device must be visible in this process
+    (not so for a driver whose GPUs are on its Ray workers)."""
+    choices = (AUTO, *DTYPES) if auto else DTYPES
+    if dtype not in choices:
+        raise ZsbrError(f"dtype {dtype!r}: expected one of {choices}")
     if device not in DEVICES:
         raise ZsbrError(f"device {device!r}: expected one of {DEVICES}")
-    if device == "cuda":
+    if device == "cuda" and here:
         import torch
 
         if not torch.cuda.is_available():
             raise ZsbrError("device 'cuda': torch sees no CUDA device here (use --device cpu)")
 
 
+@dataclass(frozen=True)
+class DtypeChoice:
+    """A resolved dtype and why it was chosen (embed's summary prints both)."""
+
+    dtype: str
+    reason: str
+
+    def __str__(self) -> str:
+        return f"{self.dtype} ({self.reason})"
+
+
+def choose_dtype(dtype: str, device: str) -> DtypeChoice:
+    """The dtype to run in: `dtype` as asked, or for "auto" bf16 on a GPU (fp16 on one without
+    bf16) or on a CPU with bf16 instructions (AMX, AVX512-BF16: 2.5-6x faster than fp32 there),
+    fp32 on other CPUs (bf16 ran ~5x slower than fp32 without them). $ZSBR_AUTO_DTYPE pins what
+    auto resolves to (the tests pin fp32, so their rows do not depend on the host).
+
+    Resolve once, before the model key is computed (the key includes the dtype)."""
+    check_dtype_device(dtype, device, auto=True, here=False)
+    if dtype != AUTO:
+        return DtypeChoice(dtype, "as asked")
+    pinned = os.environ.get(AUTO_DTYPE_ENV_VAR, "")
+    if pinned:
+        if pinned not in DTYPES:
+            raise ZsbrError(f"${AUTO_DTYPE_ENV_VAR}={pinned!r}: expected one of {DTYPES}")
+        return DtypeChoice(pinned, f"auto, pinned by ${AUTO_DTYPE_ENV_VAR}")
+    if device == "cuda":
+        if _cuda_lacks_bf16():
+            return DtypeChoice("fp16", "auto: this GPU has no bf16")
+        return DtypeChoice("bf16", "auto: on a GPU")
+    flags = [flag for flag in CPU_BF16_FLAGS if flag in cpu_flags()]
+    if flags:
+        return DtypeChoice("bf16", f"auto: this CPU has {' and '.join(flags)}")
+    return DtypeChoice("fp32", f"auto: this CPU has no bf16 instructions ({', '.join(CPU_BF16_FLAGS)})")
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags from /proc/cpuinfo (empty where there is none)."""
+    try:
+        with open("/proc/cpuinfo") as handle:
+            for line in handle:
+                if line.startswith("flags"):
+                    return set(line.partition(":")[2].split())
+    except OSError:
+        pass
+    return set()
+
+
+def _cuda_lacks_bf16() -> bool:
+    """True only for a visible GPU known to lack bf16 (a driver that sees no GPU assumes bf16)."""
+    import torch
+
+    if not torch.cuda.is_available():
+        return False
+    try:
+        return not torch.cuda.is_bf16_supported(including_emulation=False)
+    except TypeError:  # older torch: no including_emulation
+        return not torch.cuda.is_bf16_supported()
+
+
 def torch_dtype(dtype: str):
     import torch
 
-    return {"fp32": torch.float32, "bf16": torch.bfloat16}[dtype]
+    return {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[dtype]
 
 
 def resolve(name_or_path: str) -> ModelFiles:

@@ -62,7 +62,10 @@ def register(subparsers, common) -> None:
 def _model_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detector", default=None, help="detector name or directory (default: the task's)")
     parser.add_argument("--clip", default=None, help="CLIP name or directory (default: the task's)")
-    parser.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"), help="the cache's dtype")
+    parser.add_argument(
+        "--dtype", default="cache", choices=("cache", "auto", "fp32", "bf16", "fp16"),
+        help="the models' dtype; cache (default): the one the dataset's cache was embedded in",
+    )
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="where the text encoders run")
 
 
@@ -108,18 +111,25 @@ def run_task(args) -> int:
 
 
 def run_retrieve(args) -> int:
-    from zsbr.models import load_clip, load_detector
+    from zsbr.models import choose_dtype, load_clip, load_detector, model_keys
     from zsbr.retrieve.metrics import format_metrics, retrieval_metrics
-    from zsbr.retrieve.retrieve import RetrieveConfig, retrieve
+    from zsbr.retrieve.retrieve import RetrieveConfig, cache_dtype, retrieve
     from zsbr.retrieve.tasks import get_task
 
     config = RetrieveConfig(**config_fields(RetrieveConfig, args))
     warehouse = Warehouse(args.warehouse)
     with db.read(warehouse) as con:
         task = get_task(con, config.task)
-    try:  # loading models takes seconds: outside any lock
-        detector = load_detector(config.detector or task.detector, config.dtype, config.device)
-        clip = load_clip(config.clip or task.clip, config.dtype, config.device)
+    detector_name, clip_name = config.detector or task.detector, config.clip or task.clip
+    try:  # hashing weights and loading models take seconds: outside any lock
+        if config.dtype == "cache":
+            keys = model_keys(detector_name, "detector"), model_keys(clip_name, "clip")
+            with db.read(warehouse) as con:
+                dtype = cache_dtype(con, config.dataset, *keys, config.device)
+        else:
+            dtype = choose_dtype(config.dtype, config.device).dtype
+        detector = load_detector(detector_name, dtype, config.device)
+        clip = load_clip(clip_name, dtype, config.device)
     except ZsbrError as exc:
         raise ZsbrError(f"{exc} (retrieve takes the directories as --detector DIR --clip DIR)") from exc
     with db.write(warehouse) as con:

@@ -36,7 +36,7 @@ class RetrieveConfig:
     dataset: str
     detector: str | None = None  # overrides the task's detector (e.g. a local directory)
     clip: str | None = None  # overrides the task's CLIP model
-    dtype: str = "fp32"  # of both models; must match the cache's (the keys include it)
+    dtype: str = "cache"  # of both models: cache (the dtype the dataset's cache was made in) | auto | fp32 | bf16 | fp16
     device: str = "cpu"  # where the text encoders run
     camera: str | None = None  # overrides the task's camera
     skip_incomplete: bool = False  # write the complete episodes when some need missing crops
@@ -89,6 +89,30 @@ class RetrievalSummary:
                 f"  WARNING: tiny random-weight models ({', '.join(self.tiny_models)}): these scores are meaningless"
             )
         return "\n".join(lines)
+
+
+def cache_dtype(con, dataset: str, detector_keys: dict, clip_keys: dict, device: str = "cpu") -> str:
+    """The dtype the dataset's cache holds for two models, given their {dtype: model_key}
+    (models.model_keys): the one dtype with both boxes and CLIP rows cached; where several are,
+    the one `--dtype auto` picks here, else an error naming them; where none is, auto's choice
+    (retrieve then says what the cache lacks)."""
+    from zsbr.models import choose_dtype
+
+    cached = [
+        dtype
+        for dtype in detector_keys
+        if con.execute(
+            "SELECT EXISTS (SELECT 1 FROM boxes WHERE dataset = $dataset AND detector_key = $d) "
+            "AND EXISTS (SELECT 1 FROM frame_embeds WHERE dataset = $dataset AND clip_key = $c)",
+            {"dataset": dataset, "d": detector_keys[dtype], "c": clip_keys[dtype]},
+        ).fetchall()[0][0]
+    ]
+    if len(cached) == 1:
+        return cached[0]
+    auto = choose_dtype("auto", device).dtype
+    if not cached or auto in cached:
+        return auto
+    raise ZsbrError(f"dataset {dataset!r} is cached with these models in {' and '.join(cached)}: choose one with --dtype")
 
 
 def tiny_models(con, keys: list[str]) -> list[str]:
