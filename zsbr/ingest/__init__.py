@@ -119,14 +119,27 @@ def _up_to_date(warehouse: Warehouse, config: IngestConfig, source: dict) -> Ing
     return IngestSummary(config.dataset, source["source_id"], source["source_format"], manifest["counts"], [], 0.0, True)
 
 
+ENGINES = ("local", "ray")
+
+
 def ingest_source(
-    warehouse: Warehouse, config: IngestConfig, progress: bool = True, force: bool = False
+    warehouse: Warehouse, config: IngestConfig, progress: bool = True, force: bool = False, engine: str = "local",
+    workers: int | None = None, address: str | None = None,
 ) -> IngestSummary:
     """Ingest one source; re-ingesting it replaces its earlier rows. Nothing is written on error.
 
     A source already ingested with the same config from the same unchanged file is skipped
-    (`force` re-ingests it anyway).
+    (`force` re-ingests it anyway). `engine` "ray": Ray tasks read parts of the source in
+    parallel (`workers` at a time; default one per CPU of the cluster at `address`, or of a local
+    one), this process writes them (zsbr.ingest.ray_engine). How it was read is no part of the
+    source's config: the rows are the same.
     """
+    if engine not in ENGINES:
+        raise ZsbrError(f"ingest engine {engine!r}: expected one of {ENGINES}")
+    if engine == "local" and (workers is not None or address is not None):
+        raise ZsbrError("ingest workers and address: options of --engine ray only")
+    if workers is not None and workers < 1:
+        raise ZsbrError(f"ingest workers = {workers}: must be at least 1")
     started = time.perf_counter()
     reader, source_id = _open_reader(config)
     source = {
@@ -144,7 +157,12 @@ def ingest_source(
             if current is not None:
                 return current
             with SourceWriter(warehouse, config.dataset, source, config.episode_prefix) as writer:
-                bar = tqdm(reader, total=len(reader), unit="ep", desc=f"ingest {config.dataset}", disable=not progress)
+                episodes = reader
+                if engine == "ray":
+                    from zsbr.ingest.ray_engine import ray_episodes
+
+                    episodes = ray_episodes(config, reader, workers, address)
+                bar = tqdm(episodes, total=len(reader), unit="ep", desc=f"ingest {config.dataset}", disable=not progress)
                 for episode in bar:
                     writer.add(episode)
     finally:

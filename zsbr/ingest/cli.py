@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from zsbr.cli import config_fields
-from zsbr.ingest import IngestConfig, ingest_source
+from zsbr.ingest import ENGINES, IngestConfig, ingest_source
 from zsbr.warehouse import Warehouse
 
 
@@ -30,12 +30,17 @@ def register(subparsers, common) -> None:
         sub.add_argument("--dataset", required=True, help="dataset name in the warehouse")
         sub.add_argument("--episode-prefix", default="", help="prefix for episode ids (several sources, one dataset)")
         sub.add_argument("--force", action="store_true", help="re-ingest even if the source is unchanged")
+        sub.add_argument("--engine", choices=ENGINES, default="local", help="local (default) | ray: parts read by Ray tasks")
+        sub.add_argument("--workers", type=int, default=None, help="ray: parts read at once (default: one per CPU)")
+        sub.add_argument("--address", default=None, help="ray: the cluster to join (default: a local one)")
         sub.set_defaults(func=run)
 
 
 def run(args) -> int:
     config = IngestConfig(**config_fields(IngestConfig, args))
     warehouse = Warehouse(args.warehouse)
-    summary = ingest_source(warehouse, config, force=args.force)
+    summary = ingest_source(
+        warehouse, config, force=args.force, engine=args.engine, workers=args.workers, address=args.address
+    )
     print(summary)
     return 0

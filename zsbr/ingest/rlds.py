@@ -125,11 +125,24 @@ class RldsSource:
         pass
 
     def __iter__(self) -> Iterator[Episode]:
+        return self.episodes(0, self.num_episodes)
+
+    def parts(self, count: int) -> list[tuple[int, int]]:
+        """Ranges of episodes that can be read apart (the Ray engine): one per tfrecord shard."""
+        lengths = list(self.builder.info.splits[self.split].shard_lengths) or [self.num_episodes]
+        bounds = [0]
+        for length in lengths:
+            bounds.append(bounds[-1] + length)
+        return [(a, b) for a, b in zip(bounds, bounds[1:]) if b > a]
+
+    def episodes(self, start: int, stop: int) -> Iterator[Episode]:
+        """Episodes start..stop-1 of the split, in its order (a slice reads only its shards)."""
         import tensorflow_datasets as tfds
 
+        split = self.split if (start, stop) == (0, self.num_episodes) else f"{self.split}[{start}:{stop}]"
         try:
-            dataset = self.builder.as_dataset(split=self.split, decoders=self._decoders, shuffle_files=False)
-            for index, episode in enumerate(tfds.as_numpy(dataset)):
+            dataset = self.builder.as_dataset(split=split, decoders=self._decoders, shuffle_files=False)
+            for index, episode in enumerate(tfds.as_numpy(dataset), start):
                 yield self._episode(index, episode)
         except ZsbrError:
             raise

@@ -20,6 +20,13 @@ from zsbr.ingest.png import encode_png_stack
 IMAGE_SUFFIX = "_image"
 
 
+def even_parts(total: int, count: int) -> list[tuple[int, int]]:
+    """[start, stop) ranges splitting range(total) into `count` near-equal parts (none empty)."""
+    count = max(1, min(count, total))
+    bounds = [round(i * total / count) for i in range(count + 1)]
+    return [(a, b) for a, b in zip(bounds, bounds[1:]) if b > a]
+
+
 def _demo_order(name: str) -> tuple[int, str]:
     match = re.search(r"(\d+)$", name)
     return (int(match.group(1)) if match else -1, name)
@@ -77,7 +84,15 @@ class RobomimicSource:
         return len(self.demos)
 
     def __iter__(self) -> Iterator[Episode]:
-        for demo in self.demos:
+        return self.episodes(0, len(self.demos))
+
+    def parts(self, count: int) -> list[tuple[int, int]]:
+        """About `count` ranges of demos (in file order) that can be read apart (the Ray engine)."""
+        return even_parts(len(self.demos), count)
+
+    def episodes(self, start: int, stop: int) -> Iterator[Episode]:
+        """The demos start..stop-1 in file order."""
+        for demo in self.demos[start:stop]:
             try:
                 yield self._episode(demo, self.file["data"][demo])
             except (OSError, KeyError, ValueError, TypeError) as exc:  # h5py's errors on corrupt data
