@@ -33,7 +33,7 @@ from zsbr.errors import ZsbrError
 from zsbr.ray_support import ray_session
 from zsbr.warehouse import Warehouse
 
-READ_BATCHES_PER_TASK = 4  # a read task fetches the images of this many model batches
+READ_BATCHES_PER_TASK = 1  # model batches per read task (and per actor task: rows come back per task)
 READ_CPUS = 0.25  # per read task: decoding Parquet pages is light next to the models
 
 
@@ -56,9 +56,22 @@ class RayReport:
     seconds_commit: float = 0.0  # the driver's commits
     seconds: float = 0.0  # wall, start of the pipeline to the last commit
     seconds_first_batch: float = 0.0  # wall to the first batch's rows: actors' start-up (models) and the first read
-    count_first_frames: int = 0  # frames in that first batch
+    first_done_at: float = 0.0  # (wall clock) the first mapper call's end, and the last one's
+    last_done_at: float = 0.0
+    count_first_frames: int = 0  # frames of that first call
 
-    def add(self, worker: str, count_frames: int, seconds_read: float, seconds_decode: float, seconds_model: float):
+    @property
+    def steady_frames_per_s(self) -> float:
+        """Frames/s between the first mapper call's end and the last's (start-up left out)."""
+        total = sum(s.count_frames for s in self.workers.values())
+        span = self.last_done_at - self.first_done_at
+        return (total - self.count_first_frames) / span if span > 0 else float("nan")
+
+    def add(self, worker: str, count_frames: int, seconds_read: float, seconds_decode: float, seconds_model: float,
+            done_at: float):
+        if not self.first_done_at or done_at < self.first_done_at:
+            self.first_done_at, self.count_first_frames = done_at, count_frames
+        self.last_done_at = max(self.last_done_at, done_at)
         stats = self.workers[worker]
         stats.count_frames += count_frames
         stats.count_batches += 1
@@ -80,7 +93,8 @@ class RayReport:
         idle = self.count_workers * self.seconds - self.seconds_busy
         lines = [
             f"  ray {self.address}: {self.count_workers} workers, {total} frames in {self.count_batches} batches, "
-            f"{self.seconds:.1f} s wall (first batch after {self.seconds_first_batch:.1f} s: actors starting); "
+            f"{self.seconds:.1f} s wall (first batch after {self.seconds_first_batch:.1f} s: actors starting; "
+            f"then {self.steady_frames_per_s:.2f} frames/s); "
             f"read {self.seconds_read:.1f} s (tasks), decode "
             f"{sum(s.seconds_decode for s in self.workers.values()):.1f} s, model "
             f"{sum(s.seconds_model for s in self.workers.values()):.1f} s, commit {self.seconds_commit:.1f} s; "
@@ -157,7 +171,7 @@ class EmbedActor:
         seconds_read = sum(batch.column("seconds_read").to_pylist())
         return rows_to_batch(
             rows, len(frames), worker=self.worker, seconds_read=seconds_read,
-            seconds_decode=decoded - started, seconds_model=time.perf_counter() - decoded,
+            seconds_decode=decoded - started, seconds_model=time.perf_counter() - decoded, done_at=time.time(),
         )
 
 
@@ -205,10 +219,8 @@ def _run(ray, warehouse, plan, config, builder, need_detector, mapper_args, desc
             for out in dataset.iter_batches(batch_size=None, batch_format="pyarrow"):
                 if not report.seconds_first_batch:
                     report.seconds_first_batch = time.perf_counter() - began
-                    report.count_first_frames = sum(out.column("count_frames").to_pylist())
                 for rows, count_frames, stats in batch_to_rows(out):
-                    report.add(stats["worker"], count_frames, stats["seconds_read"], stats["seconds_decode"],
-                               stats["seconds_model"])
+                    report.add(count_frames=count_frames, **stats)
                     writer.write(rows, count_frames)
     report.seconds = time.perf_counter() - began
     report.seconds_commit = writer.seconds_commit

@@ -1,0 +1,191 @@
+"""Scale-out benchmark: the embed job on the local engine vs Ray Data with 1 and 2 actors.
+SPEED ONLY: default-size models with RANDOM weights (OWL-ViT B/32 at 768 px + CLIP B/32), no score
+means anything.
+
+The same N last frames (robomimic-sized 84 x 84) are embedded from scratch by each engine, in a
+fresh warehouse each time, side by side in one run:
+  local 1t / 2t   run_embed in this process, torch on 1 or 2 threads
+  ray 1 / ray 2   --engine ray on a local Ray cluster of --cpus CPUs, 1 or 2 actors of 1 thread
+Per engine: frames/s over the whole job (model loading and Ray start-up included), frames/s after
+the first batch (steady state), and for Ray the overhead per batch: the time a batch takes on
+one actor beyond what the same batch costs in this process on one thread.
+
+Ingest (--ingest-gb, 0 to skip): MB/s of the arrays ingest reads, for the h5py read alone, the
+local engine, and Ray with 1 and 2 workers, on bench/ingest.py's robomimic file (generated once,
+kept under bench/out/). Goal: >= 0.5x the h5py read rate with 2 workers.
+
+    .venv/bin/python bench/scale.py [--frames 32] [--batch-size 4] [--dtype auto] [--cpus 2] [--ingest-gb 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # tests.fixtures builds the frames in the real robomimic format
+
+from bench.columns import format_columns  # noqa: E402
+from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
+from zsbr.embed import EmbedConfig, run_embed  # noqa: E402
+from zsbr.embed.job import build_models  # noqa: E402
+from zsbr.ingest import IngestConfig, ingest_source  # noqa: E402
+from zsbr.models.tiny import write_random_models  # noqa: E402
+from zsbr.warehouse import Warehouse  # noqa: E402
+
+OUT = ROOT / "bench" / "out"
+
+
+class TimedBuilder:
+    """build_models, timing the load (the local engine's start-up)."""
+
+    def __init__(self):
+        self.seconds = 0.0
+
+    def __call__(self, config, need_detector):
+        began = time.perf_counter()
+        models = build_models(config, need_detector)
+        self.seconds += time.perf_counter() - began
+        return models
+
+
+def run_local(tmp: Path, source: Path, models: dict, args, threads: int) -> dict:
+    import torch
+
+    torch.set_num_threads(threads)
+    warehouse = fresh_warehouse(tmp, f"local{threads}", source)
+    builder = TimedBuilder()
+    summary = run_embed(warehouse, config(models, args), builder=builder, progress=False)
+    steady = summary.seconds - builder.seconds
+    return {"engine": f"local {threads}t", "frames": summary.count_planned, "seconds": summary.seconds,
+            "frames_per_s": summary.count_planned / summary.seconds, "steady_seconds": steady,
+            "steady_frames_per_s": summary.count_planned / steady, "startup_seconds": builder.seconds,
+            "dtype": summary.dtype}
+
+
+def run_ray(tmp: Path, source: Path, models: dict, args, workers: int) -> dict:
+    warehouse = fresh_warehouse(tmp, f"ray{workers}", source)
+    summary = run_embed(warehouse, config(models, args, engine="ray", workers=workers), progress=False)
+    report = summary.engine_report
+    steady = report.last_done_at - report.first_done_at  # first mapper call's end to the last's
+    return {"engine": f"ray {workers}", "frames": summary.count_planned, "seconds": summary.seconds,
+            "frames_per_s": summary.count_planned / summary.seconds, "steady_seconds": steady,
+            "steady_frames_per_s": report.steady_frames_per_s,
+            "startup_seconds": summary.seconds - report.seconds + report.seconds_first_batch,
+            "batches": report.count_batches, "busy_seconds": report.seconds_busy,
+            "ray_report": summary.engine_lines, "dtype": summary.dtype}
+
+
+def config(models: dict, args, **engine) -> EmbedConfig:
+    return EmbedConfig(dataset="bench", detector=models["owlvit"], clip=models["clip"], dtype=args.dtype,
+                       batch_size=args.batch_size, **engine)
+
+
+def fresh_warehouse(tmp: Path, name: str, source: Path) -> Warehouse:
+    warehouse = Warehouse(tmp / name)
+    ingest_source(warehouse, IngestConfig("robomimic", str(source), "bench"), progress=False)
+    return warehouse
+
+
+def bench_ingest(tmp: Path, size_gb: float) -> list[dict]:
+    """h5py read vs ingest on each engine (Ray already initialised), in MB/s of the arrays read."""
+    import subprocess
+
+    from bench.ingest import generate, phase_read
+
+    path = OUT / f"robomimic_{size_gb:g}gb.hdf5"
+    if not path.exists():
+        print(f"generating {path} ...", flush=True)
+        generate(path, size_gb)
+    subprocess.run(["cat", str(path)], stdout=subprocess.DEVNULL, check=True)  # warm the page cache
+    read = min((phase_read(str(path)) for _ in range(2)), key=lambda r: r["seconds"])
+    rows = [{"engine": "h5py read", "seconds": read["seconds"], "MB_per_s": read["bytes"] / read["seconds"] / 1e6}]
+    for engine, workers in (("local", None), ("ray", 1), ("ray", 2)):
+        warehouse = Warehouse(tmp / f"ingest_{engine}_{workers}")
+        began = time.perf_counter()
+        ingest_source(warehouse, IngestConfig("robomimic", str(path), "bench"), progress=False, engine=engine,
+                      workers=workers)
+        seconds = time.perf_counter() - began
+        rows.append({"engine": engine if workers is None else f"ray {workers}", "seconds": seconds,
+                     "MB_per_s": read["bytes"] / seconds / 1e6})
+    for row in rows:
+        row["over_read_rate"] = row["MB_per_s"] / rows[0]["MB_per_s"]
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=32)
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--dtype", default="auto")
+    parser.add_argument("--cpus", type=int, default=os.cpu_count(), help="CPUs of the local Ray cluster")
+    parser.add_argument("--size", choices=("base", "tiny"), default="base", help="tiny: a quick check of the bench itself")
+    parser.add_argument("--ingest-gb", type=float, default=1.0, help="size of the ingest bench file (0: no ingest bench)")
+    parser.add_argument("--out", type=Path, default=OUT / "scale.json")
+    args = parser.parse_args(argv)
+    import ray
+
+    models_dir = OUT / "models" / args.size
+    if not all((models_dir / f / "config.json").is_file() for f in ("owlvit", "clip")):
+        write_random_models(models_dir, args.size, ("owlvit", "clip"))
+    models = {f: str(models_dir / f) for f in ("owlvit", "clip")}
+    load_before = os.getloadavg()
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        source = write_robomimic_hdf5(Path(tmp) / "bench.hdf5", lengths=[2] * args.frames, image_size=84)
+        for threads in (1, 2):
+            results.append(run_local(Path(tmp), source, models, args, threads))
+        began = time.perf_counter()
+        ray.init(num_cpus=args.cpus, include_dashboard=False, logging_level="WARNING", log_to_driver=False)
+        ray_start = time.perf_counter() - began
+        try:
+            for workers in (1, 2):
+                results.append(run_ray(Path(tmp), source, models, args, workers))
+            ingest = bench_ingest(Path(tmp), args.ingest_gb) if args.ingest_gb else []
+        finally:
+            ray.shutdown()
+    local1 = results[0]
+    per_batch_local = local1["steady_seconds"] / max(local1["frames"] / args.batch_size, 1)
+    ray1 = results[2]
+    per_batch_ray = ray1["steady_seconds"] / max(ray1["batches"] - 1, 1)
+    overhead = {"seconds_per_batch_local_1t": per_batch_local, "seconds_per_batch_ray_1_actor": per_batch_ray,
+                "ray_overhead_seconds_per_batch": per_batch_ray - per_batch_local, "ray_init_seconds": ray_start}
+    meta = {
+        "note": "speed only: default-size RANDOM-weight models; no score means anything",
+        "size": args.size, "batch_size": args.batch_size, "ray_cpus": args.cpus,
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "load_average_before": load_before, "load_average_after": os.getloadavg(), "ray": ray.__version__,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"meta": meta, "results": results, "overhead": overhead, "ingest": ingest}, indent=2))
+    rows = [
+        ("frames", lambda r: r["frames"]),
+        ("dtype", lambda r: r["dtype"].split(" ")[0]),
+        ("job frames/s (start-up included)", lambda r: f"{r['frames_per_s']:.2f}"),
+        ("steady frames/s (after the first batch)", lambda r: f"{r['steady_frames_per_s']:.2f}"),
+        ("start-up s (models, actors)", lambda r: f"{r['startup_seconds']:.1f}"),
+        ("job s", lambda r: f"{r['seconds']:.1f}"),
+    ]
+    print(f"scale bench ({args.size} owlvit + clip, random weights: SPEED ONLY), batch {args.batch_size}, "
+          f"Ray on {args.cpus} CPUs, load average {load_before[0]:.1f} before, {meta['load_average_after'][0]:.1f} after")
+    print("\n".join(format_columns([("", lambda r: r["engine"]), *rows], results)))
+    print(f"ray overhead per batch (1 actor vs local on 1 thread, steady state): "
+          f"{overhead['ray_overhead_seconds_per_batch']:+.3f} s ({per_batch_ray:.3f} vs {per_batch_local:.3f} s); "
+          f"ray.init {ray_start:.1f} s")
+    if ingest:
+        print(f"ingest of a {args.ingest_gb:g} GB robomimic file (MB/s of the arrays read; goal >= 0.5x h5py with 2 workers):")
+        print("\n".join(format_columns([("", lambda r: r["engine"]), ("s", lambda r: f"{r['seconds']:.1f}"),
+                                        ("MB/s", lambda r: f"{r['MB_per_s']:.0f}"),
+                                        ("x h5py read", lambda r: f"{r['over_read_rate']:.2f}")], ingest)))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
