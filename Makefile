@@ -9,7 +9,7 @@ INSTALLED := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export TF_CPP_MIN_LOG_LEVEL ?= 2
 
-.PHONY: install system-deps test test-all demo ingest embed models-tiny bench bench-ingest bench-embed bench-retrieve bench-train bench-concurrency
+.PHONY: install system-deps test test-all demo ingest embed models-tiny bench bench-ingest bench-embed bench-retrieve bench-train bench-concurrency bench-scale
 
 install: $(INSTALLED)
 
@@ -46,7 +46,7 @@ models-tiny: install
 
 # Benchmarks: random-weight default-size models measure speed only. The whole set takes about an
 # hour on 2 cores (embed ~30 min); run one with e.g. `make bench-embed`.
-bench: bench-ingest bench-embed bench-retrieve bench-train bench-concurrency
+bench: bench-ingest bench-embed bench-retrieve bench-train bench-concurrency bench-scale
 
 bench-ingest: install
 	$(PY) bench/ingest.py
@@ -59,6 +59,9 @@ bench-retrieve: install
 
 bench-train: install
 	$(PY) bench/train.py --threads 1
+
+bench-scale: install
+	$(PY) bench/scale.py --frames 32 --batch-size 4 --ingest-gb 1
 
 bench-concurrency: install
 	$(PY) bench/concurrency.py --models tiny --repeats 2

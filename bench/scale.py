@@ -6,9 +6,9 @@ The same N last frames (robomimic-sized 84 x 84) are embedded from scratch by ea
 fresh warehouse each time, side by side in one run:
   local 1t / 2t   run_embed in this process, torch on 1 or 2 threads
   ray 1 / ray 2   --engine ray on a local Ray cluster of --cpus CPUs, 1 or 2 actors of 1 thread
-Per engine: frames/s over the whole job (model loading and Ray start-up included), frames/s after
-the first batch (steady state), and for Ray the overhead per batch: the time a batch takes on
-one actor beyond what the same batch costs in this process on one thread.
+Per engine: frames/s over the whole job (model loading and Ray start-up included), frames/s from
+the first batch's end to the last's (steady state), and for Ray the overhead per batch: the time
+a batch takes on one actor beyond what a batch costs in this process on one thread (steady state).
 
 Ingest (--ingest-gb, 0 to skip): MB/s of the arrays ingest reads, for the h5py read alone, the
 local engine, and Ray with 1 and 2 workers, on bench/ingest.py's robomimic file (generated once,
@@ -43,16 +43,32 @@ OUT = ROOT / "bench" / "out"
 
 
 class TimedBuilder:
-    """build_models, timing the load (the local engine's start-up)."""
+    """build_models, timing the load (the local engine's start-up) and when each batch's CLIP pass
+    (the mapper's last step, once per batch) ends: the local engine's steady rate is measured
+    between the first batch's end and the last's, as the Ray report's is."""
 
     def __init__(self):
         self.seconds = 0.0
+        self.done_at: list[tuple[float, int]] = []  # (time, frames of the batch)
 
     def __call__(self, config, need_detector):
         began = time.perf_counter()
-        models = build_models(config, need_detector)
+        detector, clip = build_models(config, need_detector)
         self.seconds += time.perf_counter() - began
-        return models
+        embed_images = clip.embed_images
+
+        def timed(images):
+            out = embed_images(images)
+            self.done_at.append((time.time(), config.batch_size))
+            return out
+
+        clip.embed_images = timed
+        return detector, clip
+
+    def steady(self, count_frames: int) -> tuple[float, float]:
+        """(seconds, frames/s) from the first batch's end to the last's."""
+        span = self.done_at[-1][0] - self.done_at[0][0]
+        return span, (count_frames - self.done_at[0][1]) / span
 
 
 def run_local(tmp: Path, source: Path, models: dict, args, threads: int) -> dict:
@@ -62,10 +78,10 @@ def run_local(tmp: Path, source: Path, models: dict, args, threads: int) -> dict
     warehouse = fresh_warehouse(tmp, f"local{threads}", source)
     builder = TimedBuilder()
     summary = run_embed(warehouse, config(models, args), builder=builder, progress=False)
-    steady = summary.seconds - builder.seconds
+    steady, rate = builder.steady(summary.count_planned)
     return {"engine": f"local {threads}t", "frames": summary.count_planned, "seconds": summary.seconds,
             "frames_per_s": summary.count_planned / summary.seconds, "steady_seconds": steady,
-            "steady_frames_per_s": summary.count_planned / steady, "startup_seconds": builder.seconds,
+            "steady_frames_per_s": rate, "startup_seconds": builder.seconds, "batches": len(builder.done_at),
             "dtype": summary.dtype}
 
 
@@ -151,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             ray.shutdown()
     local1 = results[0]
-    per_batch_local = local1["steady_seconds"] / max(local1["frames"] / args.batch_size, 1)
+    per_batch_local = local1["steady_seconds"] / max(local1["batches"] - 1, 1)
     ray1 = results[2]
     per_batch_ray = ray1["steady_seconds"] / max(ray1["batches"] - 1, 1)
     overhead = {"seconds_per_batch_local_1t": per_batch_local, "seconds_per_batch_ray_1_actor": per_batch_ray,
@@ -168,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         ("frames", lambda r: r["frames"]),
         ("dtype", lambda r: r["dtype"].split(" ")[0]),
         ("job frames/s (start-up included)", lambda r: f"{r['frames_per_s']:.2f}"),
-        ("steady frames/s (after the first batch)", lambda r: f"{r['steady_frames_per_s']:.2f}"),
+        ("steady frames/s (first batch's end to last's)", lambda r: f"{r['steady_frames_per_s']:.2f}"),
         ("start-up s (models, actors)", lambda r: f"{r['startup_seconds']:.1f}"),
         ("job s", lambda r: f"{r['seconds']:.1f}"),
     ]
