@@ -7,6 +7,7 @@ import h5py
 import numpy as np
 import pytest
 
+from zsbr.atomic import TMP_MARK
 from zsbr.cli import main
 from zsbr.errors import ZsbrError
 from zsbr.ingest import IngestConfig, ingest_source
@@ -120,4 +121,4 @@ def test_render_errors_exit_2_and_leave_the_file_unchanged(sim_copy, tmp_path, c
     assert main(["render", str(path), "--camera", "no_such_camera", "--size", "32"]) == 2
     assert "no_such_camera" in capsys.readouterr().err
     assert path.read_bytes() == before
-    assert not list(tmp_path.glob(".*.tmp"))
+    assert not list(tmp_path.glob(f".*{TMP_MARK}*"))

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from zsbr.atomic import TMP_MARK
 from zsbr import db
 from zsbr.cli import main
 from zsbr.sim.recorded import AssetMap
@@ -140,7 +141,7 @@ def test_missing_model_file_is_one_line_and_leaves_the_file(tmp_path, capsys):
     err = error_line(capsys.readouterr().err)
     assert "model_1.xml" in err and "neither inline MJCF nor a file beside the HDF5" in err
     assert path.read_bytes() == before
-    assert not list(path.parent.glob(".*.tmp"))
+    assert not list(path.parent.glob(f".*{TMP_MARK}*"))
 
 
 def test_a_read_only_file_is_refused_even_where_it_could_be_written(tmp_path, capsys):
@@ -149,7 +150,7 @@ def test_a_read_only_file_is_refused_even_where_it_could_be_written(tmp_path, ca
     before = path.read_bytes()
     assert main(["render", str(path)]) == 2
     assert "the file is read-only; render a writable copy" in error_line(capsys.readouterr().err)
-    assert path.read_bytes() == before and not list(path.parent.glob(".*.tmp"))
+    assert path.read_bytes() == before and not list(path.parent.glob(f".*{TMP_MARK}*"))
 
 
 def test_an_asset_found_nowhere_is_refused_by_name(tmp_path, capsys):

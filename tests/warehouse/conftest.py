@@ -10,13 +10,13 @@ from tests.embed.conftest import ingested, tiny_config  # noqa: F401  (fixtures:
 from tests.fixtures.robomimic import write_robomimic_hdf5
 from tests.processes import Poller
 
-BIG = dict(lengths=[40] * 40, image_size=84, cameras=("agentview", "robot0_eye_in_hand"))
-BIG_COUNTS = {"episodes": 40, "steps": 1600, "frames": 3200}
+BIG = dict(lengths=[40] * 100, image_size=84, cameras=("agentview", "robot0_eye_in_hand"))
+BIG_COUNTS = {"episodes": 100, "steps": 4000, "frames": 8000}
 
 
 @pytest.fixture(scope="session")
 def big_hdf5(tmp_path_factory) -> Path:
-    """40 episodes x 40 steps x 2 cameras of 84 px: an ingest of ~2 s, long enough to catch."""
+    """100 episodes x 40 steps x 2 cameras of 84 px: an ingest of ~5 s, long enough to catch."""
     return write_robomimic_hdf5(tmp_path_factory.mktemp("big") / "big.hdf5", **BIG)
 
 

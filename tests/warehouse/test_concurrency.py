@@ -46,9 +46,9 @@ def dataset_counts(warehouse, dataset: str) -> dict:
     return dict(zip(("episodes", "steps", "frames"), rows(warehouse, query, {"d": dataset})[0]))
 
 
-def undisturbed_cache(tmp_path, tiny_config) -> dict:
+def undisturbed_cache(tmp_path, tiny_config, lengths=LENGTHS) -> dict:
     """The cache rows of `demo` embedded alone (frames all, one frame a batch) in a fresh warehouse."""
-    clean = ingest(Warehouse(tmp_path / "clean"), tmp_path / "clean_src")
+    clean = ingest(Warehouse(tmp_path / "clean"), tmp_path / "clean_src", lengths=lengths)
     run_embed(clean, tiny_config(frames="all", batch_size=1), progress=False)
     return {table: rows(clean, query) for table, query in CACHE.items()}
 
@@ -62,19 +62,22 @@ def test_reads_and_another_writers_cleanup_never_harm_a_running_ingest(warehouse
     with poller(warehouse, "SELECT count(*) FROM episodes") as reader:
         process = ingest_process(warehouse, big_hdf5, "big")
         wait_for_progress(process, minimum=5)
-        # The reproduction of the bug: opening the warehouse used to delete the live ingest's staging.
-        assert run_zsbr("sql", "SELECT count(*) FROM episodes", "--warehouse", str(warehouse.root)).returncode == 0
         assert list((warehouse.root / STAGING_DIR).glob("*/big-*")), "the ingest's staging should exist now"
-        assert run_zsbr("migrate", "--warehouse", str(warehouse.root)).returncode == 0  # a writer's recovery
+        # A writer's recovery, then the reproduction of the bug: opening the warehouse to read
+        # used to delete the live ingest's staging.
+        assert run_zsbr("migrate", "--warehouse", str(warehouse.root)).returncode == 0
+        assert run_zsbr("sql", "SELECT count(*) FROM episodes", "--warehouse", str(warehouse.root)).returncode == 0
         assert process.poll() is None, "the ingest finished before the other jobs ran beside it"
         finish(process)
     assert dataset_counts(warehouse, "big") == BIG_COUNTS
-    assert reader.values and set(reader.values) <= {0, 40}  # a partition appears whole or not at all
+    assert reader.values and set(reader.values) <= {0, 100}  # a partition appears whole or not at all
     assert not [p for p in (warehouse.root / STAGING_DIR).iterdir() if p.is_dir()]
 
 
-def test_reads_during_an_embed_answer_at_once_and_see_it_grow(ingested, tiny_models, tiny_config, tmp_path, poller):
-    expected = undisturbed_cache(tmp_path, tiny_config)
+def test_reads_during_an_embed_answer_at_once_and_see_it_grow(warehouse, tiny_models, tiny_config, tmp_path, poller):
+    lengths = [60, 60, 60]  # 180 frames, one a batch: several seconds of commits to read between
+    ingested = ingest(warehouse, tmp_path / "src", lengths=lengths)
+    expected = undisturbed_cache(tmp_path, tiny_config, lengths)
     raw_reads = 0
     with poller(ingested, "SELECT count(*) FROM frame_embeds") as reader:
         process = embed_process(ingested, tiny_models)
@@ -170,12 +173,12 @@ def test_kill_9_of_one_writer_loses_nothing_of_the_other(ingested, big_hdf5, tin
     finish(other)
     assert dataset_counts(ingested, "big_again") == BIG_COUNTS
     kept = rows(ingested, "SELECT count(*) FROM frame_embeds WHERE dataset = 'big'")[0][0]
-    assert committed <= kept < 40
+    assert committed <= kept < 100
     rerun = run_zsbr("embed", "--warehouse", str(ingested.root), "--dataset", "big", "--camera", "agentview",
                      "--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"])
     assert rerun.returncode == 0, rerun.stderr[-2000:]
-    assert f"{kept} already cached, {40 - kept} computed" in rerun.stdout
-    assert rows(ingested, "SELECT count(*), count(DISTINCT episode_id) FROM frame_embeds WHERE dataset = 'big'")[0] == (40, 40)
+    assert f"{kept} already cached, {100 - kept} computed" in rerun.stdout
+    assert rows(ingested, "SELECT count(*), count(DISTINCT episode_id) FROM frame_embeds WHERE dataset = 'big'")[0] == (100, 100)
 
 
 def test_a_reader_waits_for_a_writer_with_a_message_then_gives_up_cleanly(ingested, tmp_path):

@@ -16,7 +16,7 @@ import csv
 import json
 from pathlib import Path
 
-from zsbr.export.atomic import atomic_output
+from zsbr.atomic import atomic_output
 from zsbr.export.reader import RetrievalExport
 
 FORMAT = "zsbr-episodes"

@@ -13,6 +13,7 @@ import io
 import math
 from pathlib import Path
 
+from zsbr.atomic import atomic_output
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.metrics import retrieval_metrics
 from zsbr.retrieve.retrieve import tiny_models
@@ -231,7 +232,6 @@ def write_report(con, task_name: str, dataset: str, out, gallery: int = 6) -> Pa
     path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
     page = render_report(con, task_name, dataset, gallery)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(page, encoding="utf-8")
-    tmp.replace(path)
+    with atomic_output(path) as tmp:
+        tmp.write_text(page, encoding="utf-8")
     return path

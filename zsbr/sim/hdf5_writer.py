@@ -8,14 +8,16 @@ mask/<key> = byte strings of demo names for success, failure, train, valid.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import sys
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from zsbr.errors import ZsbrError
+from zsbr.atomic import atomic_output
 from zsbr.sim.episode import Episode
 
 
@@ -36,7 +38,6 @@ class RobomimicWriter:
 
     def __init__(self, path: str | os.PathLike, env_args: dict, valid_fraction: float = 0.1, attrs: dict | None = None):
         self.path = Path(path)
-        self.tmp_path = self.path.with_name(f".{self.path.name}.tmp")
         self.env_args = env_args
         self.valid_fraction = valid_fraction
         self.attrs = attrs or {}
@@ -44,12 +45,11 @@ class RobomimicWriter:
         self.file: h5py.File | None = None
 
     def __enter__(self) -> "RobomimicWriter":
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.file = h5py.File(self.tmp_path, "w")
-        except OSError as exc:
-            raise ZsbrError(f"{self.path}: cannot write ({exc})") from exc
-        self.file.create_group("data")
+        with contextlib.ExitStack() as stack:
+            tmp_path = stack.enter_context(atomic_output(self.path))
+            self.file = stack.enter_context(h5py.File(tmp_path, "w"))
+            self.file.create_group("data")
+            self._open = stack.pop_all()  # closes the file, then commits or removes it
         return self
 
     def add(self, episode: Episode) -> None:
@@ -68,18 +68,14 @@ class RobomimicWriter:
                 group.create_dataset(f"{prefix}/{key}", data=values)
         self.labels[name] = episode.success
 
-    def __exit__(self, exc_type, exc, tb) -> None:
-        committed = False
-        try:
-            if exc_type is None:
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is None:
+            try:
                 self._finish()
-                committed = True
-        finally:
-            self.file.close()
-            if committed:
-                os.replace(self.tmp_path, self.path)
-            else:
-                self.tmp_path.unlink(missing_ok=True)
+            except BaseException:
+                self._open.__exit__(*sys.exc_info())
+                raise
+        return self._open.__exit__(exc_type, exc, tb)
 
     def _finish(self) -> None:
         data = self.file["data"]

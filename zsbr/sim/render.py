@@ -14,7 +14,6 @@ The file is rewritten through a temporary copy, so a failed render leaves it as 
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 import stat
@@ -26,6 +25,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
+from zsbr.atomic import atomic_output
 from zsbr.errors import ZsbrError
 from zsbr.sim import envs, recorded
 
@@ -173,13 +173,12 @@ def render_file(config: RenderConfig, progress: bool = True) -> RenderSummary:
     if not path.stat().st_mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH):  # root may write it anyway
         raise ZsbrError(f"{path}: the file is read-only; render a writable copy")
     started = time.perf_counter()
-    tmp_path = path.with_name(f".{path.name}.render.tmp")
-    try:
-        shutil.copy(path, tmp_path)  # content and mode: the rewritten file keeps its permissions
-    except OSError as exc:
-        raise ZsbrError(f"{path}: cannot write its temporary copy beside it ({exc}); render a writable copy") from exc
     summary = RenderSummary(str(path))
-    try:
+    with atomic_output(path) as tmp_path:
+        try:
+            shutil.copy(path, tmp_path)  # content and mode: the rewritten file keeps its permissions
+        except OSError as exc:
+            raise ZsbrError(f"{path}: cannot write its temporary copy beside it ({exc}); render a writable copy") from exc
         with h5py.File(tmp_path, "r+") as file:
             scenes = _scenes(path, file, config.assets)
             data = file["data"]
@@ -195,9 +194,6 @@ def render_file(config: RenderConfig, progress: bool = True) -> RenderSummary:
             summary.note = scenes.note
             record = {**asdict(config), "note": summary.note}
             data.attrs[RENDER_ATTR] = json.dumps(record, sort_keys=True)
-        os.replace(tmp_path, path)
-    finally:
-        tmp_path.unlink(missing_ok=True)
     summary.seconds = time.perf_counter() - started
     return summary
 

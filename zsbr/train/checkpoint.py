@@ -8,13 +8,13 @@ written to a temporary file and renamed, so a crash never leaves a half-written 
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from zsbr import __version__
+from zsbr.atomic import atomic_output
 from zsbr.errors import ZsbrError
 from zsbr.train.config import TrainConfig
 from zsbr.train.normalize import ObsNormalizer
@@ -46,9 +46,8 @@ def save(path: Path, policy: BCRNNGMM, optimizer: torch.optim.Optimizer, config:
         "model": policy.state_dict(),
         "optimizer": optimizer.state_dict(),
     }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    with atomic_output(path) as tmp:
+        torch.save(payload, tmp)
 
 
 def load(path: Path) -> Checkpoint:

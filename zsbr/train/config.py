@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from zsbr import resources
+from zsbr.atomic import atomic_output
 from zsbr.errors import ZsbrError
 from zsbr.warehouse import check_identifier
 
@@ -149,9 +150,8 @@ class TrainConfig:
         return asdict(self)
 
     def save(self, path: Path) -> None:
-        tmp = path.with_name(path.name + ".tmp")  # a reader never sees half a file
-        tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-        tmp.replace(path)
+        with atomic_output(path) as tmp:  # a reader never sees half a file
+            tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
     def from_dict(cls, spec: dict, source: str = "config") -> "TrainConfig":

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from zsbr.atomic import atomic_output
 from zsbr.errors import ZsbrError
 
 CONFIG_FILE = "config.json"
@@ -41,6 +42,5 @@ def read_json(run: Path, name: str) -> dict:
 
 def write_json(path: Path, value: dict) -> None:
     """Write through a temporary file so a reader never sees half a file."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(value, indent=2) + "\n")
-    tmp.replace(path)
+    with atomic_output(path) as tmp:
+        tmp.write_text(json.dumps(value, indent=2) + "\n")

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from zsbr.atomic import atomic_output
 from zsbr.errors import ZsbrError
 from zsbr.train import checkpoint, run_dir
 from zsbr.train.config import TrainConfig, with_bounds
@@ -141,9 +142,8 @@ def _truncate_metrics(path: Path, state: Progress) -> None:
     completed = state.epoch - 1 if state.epoch_batches else state.epoch
     lines = path.read_text().splitlines() if path.exists() else []
     kept = [line for line in lines if json.loads(line)["epoch"] <= completed]
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(line + "\n" for line in kept))
-    tmp.replace(path)
+    with atomic_output(path) as tmp:
+        tmp.write_text("".join(line + "\n" for line in kept))
 
 
 def _loop(out: Path, config: TrainConfig, selection: Selection, data: SequenceDataset, policy: BCRNNGMM,

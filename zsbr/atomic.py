@@ -1,8 +1,10 @@
 """Files that appear whole or not at all: write a temporary file beside the target, fsync it, rename.
 
-A temporary file is named after its target, host and process (`.<name>.zsbr-tmp-<host>-<pid>-<random>`),
-so two exports never share one, and the next export to the same target removes those whose process
-has died on this host (a kill -9 mid-write). Nobody else's live temporary file is touched.
+The one way zsbr writes a file outside the warehouse's partitions (run configs, checkpoints,
+metrics, reports, exports, generated and rendered HDF5). A temporary file is named after its
+target, host and process (`.<name>.zsbr-tmp-<host>-<pid>-<random>`), so two writers never share
+one, and the next write to the same target removes those whose process has died on this host (a
+kill -9 mid-write). Nobody else's live temporary file is touched.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from filelock import FileLock
 from zsbr.errors import ZsbrError
 from zsbr.warehouse import wait_for_lock
 
-_TMP_MARK = ".zsbr-tmp-"
+TMP_MARK = ".zsbr-tmp-"
 
 
 def _host() -> str:
@@ -32,7 +34,7 @@ def atomic_output(target: Path):
     """Yield a temporary path beside `target`; when the block succeeds it becomes `target`
     (fsynced, renamed, directory fsynced); when it fails or is interrupted it is removed."""
     target = Path(target)
-    tmp = target.with_name(f".{target.name}{_TMP_MARK}{_host()}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    tmp = target.with_name(f".{target.name}{TMP_MARK}{_host()}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         remove_dead_temporaries(target)
@@ -64,9 +66,9 @@ def exclusive(target: Path):
 
 def remove_dead_temporaries(target: Path) -> list[Path]:
     """Remove the temporary files of `target` left by processes of this host that are gone."""
-    pattern = re.compile(rf"^\.{re.escape(target.name)}{re.escape(_TMP_MARK)}{re.escape(_host())}-(\d+)-[0-9a-f]+$")
+    pattern = re.compile(rf"^\.{re.escape(target.name)}{re.escape(TMP_MARK)}{re.escape(_host())}-(\d+)-[0-9a-f]+$")
     removed = []
-    for path in target.parent.glob(f".{glob.escape(target.name)}{_TMP_MARK}*"):
+    for path in target.parent.glob(f".{glob.escape(target.name)}{TMP_MARK}*"):
         match = pattern.match(path.name)
         if match and not _alive(int(match.group(1))):
             path.unlink(missing_ok=True)
