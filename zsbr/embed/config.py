@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 from zsbr.embed.frames import FrameRule
@@ -83,9 +83,6 @@ class EmbedConfig:
     def boxes_per_frame(self, num_patches: int) -> int:
         """Candidate boxes a frame should have cached: every patch, or the top-k of them."""
         return num_patches if self.all_patches else min(self.top_k, num_patches)
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), indent=2)
 
 
 def detector_num_patches(name_or_path: str) -> int:

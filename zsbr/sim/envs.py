@@ -7,7 +7,6 @@ replay and rendering construct exactly the same simulator.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 from dataclasses import dataclass
@@ -106,10 +105,6 @@ def make_env(
         return robosuite.make(args["env_name"], seed=seed, hard_reset=hard_reset, **kwargs)
     except Exception as exc:  # robosuite raises bare Exception/AssertionError on bad kwargs
         raise ZsbrError(f"cannot build robosuite env {args.get('env_name')!r} from env_args: {exc}") from exc
-
-
-def dumps(args: dict) -> str:
-    return json.dumps(args, sort_keys=True)
 
 
 def load_model(env, model_file: str) -> None:
