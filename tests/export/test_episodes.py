@@ -1,17 +1,21 @@
 """`zsbr export --to episodes` (JSON, CSV) and `--to parquet`: the decisions, their episodes, the
-models and prompts that decided, compared with the retrievals table."""
+models and prompts that decided (the task as it decided, not as changed since), compared with the
+retrievals table."""
 
 from __future__ import annotations
 
 import csv
 import json
+from dataclasses import replace
 
 import pyarrow.parquet as pq
 
 from tests.export.conftest import PROMPTS, TASK
 from tests.export.helpers import export
 from zsbr import db
+from zsbr.cli import main
 from zsbr.retrieve.decisions import TINY_WARNING
+from zsbr.retrieve.tasks import LIVE_TASK_NOTE, add_task, get_task
 
 
 def _retrievals(pipeline, dataset: str) -> dict[str, tuple]:
@@ -89,3 +93,22 @@ def test_lerobot_episodes_carry_their_episode_index(pipeline, tmp_path, capsys):
     assert {r["episode_id"]: r["episode_index"] for r in doc["episodes"]} == {e: row[4] for e, row in expected.items()}
     assert doc["sources"][0]["source_format"] == "lerobot"
     assert "LeRobot episode_index" in stdout
+
+
+def test_the_export_names_the_task_as_it_decided_not_as_it_was_changed_since(private_warehouse, tmp_path, capsys):
+    with db.write(private_warehouse) as con:
+        decided = get_task(con, TASK)
+        add_task(con, replace(decided, success_prompts=("a red cube",), threshold=0.5), replace=True)
+    out = tmp_path / "changed.json"
+    argv = ["export", TASK, "--dataset", "one", "--to", "episodes", str(out), "--warehouse", str(private_warehouse.root)]
+    assert main(argv) == 0
+    doc = json.loads(out.read_text())
+    assert doc["prompts"] == PROMPTS and doc["rules"]["threshold"] == 0 and doc["task_note"] is None
+    assert "WARNING: this retrieval was written before" not in capsys.readouterr().err
+
+    with db.write(private_warehouse) as con:  # as a retrieval written before the record (format 2) reads
+        con.execute("DELETE FROM retrieval_tasks WHERE task = ? AND dataset = 'one'", [TASK])
+    assert main(argv) == 0
+    doc = json.loads(out.read_text())
+    assert doc["prompts"]["success"] == ["a red cube"] and doc["rules"]["threshold"] == 0.5
+    assert doc["task_note"] == LIVE_TASK_NOTE and f"WARNING: {LIVE_TASK_NOTE}" in capsys.readouterr().err

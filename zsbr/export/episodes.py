@@ -1,6 +1,7 @@
 """--to episodes: a retrieval as a list of episodes, for any trainer; JSON or CSV (by the suffix).
 
-JSON: the provenance (task, dataset, models, prompts, rules, is_tiny_random, warning), then
+JSON: the provenance (task, dataset, models, the prompts and rules that decided, is_tiny_random,
+warning, task_note), then
 - `episode_ids`: the retrieved episodes' ids;
 - `episode_index`: their LeRobot episode indices, where every scored episode comes from one
   LeRobot dataset (else null), so `LeRobotDataset(repo_id, episodes=doc["episode_index"])` loads

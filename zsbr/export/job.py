@@ -13,6 +13,7 @@ from zsbr.export.parquet import write_parquet
 from zsbr.export.reader import read_export
 from zsbr.export.robomimic import export_robomimic
 from zsbr.retrieve.decisions import TINY_WARNING
+from zsbr.retrieve.tasks import LIVE_TASK_NOTE
 from zsbr.warehouse import Warehouse
 
 
@@ -53,6 +54,8 @@ def run_export(warehouse: Warehouse, config: ExportConfig) -> ExportSummary:
         details = write_parquet(export, path)
     if export.is_tiny_random:
         print(f"WARNING: {TINY_WARNING}", file=sys.stderr, flush=True)
+    if not export.task_recorded:
+        print(f"WARNING: {LIVE_TASK_NOTE}", file=sys.stderr, flush=True)
     header = export.provenance()
     return ExportSummary(
         config.task, config.dataset, config.to, str(path), header["count_scored"], header["count_retrieved"],

@@ -1,8 +1,9 @@
 """What an export writes, read in one read-only connection: a task's decisions on a dataset joined
 with their episodes' metadata, the dataset's episodes, the two models and the task's definition.
 
-The retrievals rows do not store prompts: the prompts exported are the task's definition as it
-stands when the export runs (the catalog's, or the user task's).
+The prompts and rules exported are the task as it decided (`retrieval_tasks`), not as it stands
+when the export runs: a task changed since its retrieval does not relabel the decisions. A
+retrieval written before that record (warehouse format 2) exports the task as it is now, and says so.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import zsbr
 from zsbr import db
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.decisions import TINY_WARNING, Decisions, read_decisions
-from zsbr.retrieve.tasks import Task, get_task
+from zsbr.retrieve.tasks import LIVE_TASK_NOTE, Task, decided_task
 from zsbr.warehouse import Warehouse
 
 # episodes columns not exported: the key (already there) and model_file, the MJCF XML kept to
@@ -35,6 +36,7 @@ class RetrievalExport:
     rows: pa.Table
     episodes: pa.Table  # every episode of the dataset: _EPISODE_KEYS
     task: Task
+    task_recorded: bool  # False: the retrieval predates the record, `task` is the live definition
     models: dict  # "detector" / "clip" -> their models row
 
     @property
@@ -49,6 +51,7 @@ class RetrievalExport:
             "dataset": self.decisions.dataset,
             "is_tiny_random": self.is_tiny_random,
             "warning": TINY_WARNING if self.is_tiny_random else None,
+            "task_note": None if self.task_recorded else LIVE_TASK_NOTE,
             "detector": self.models["detector"],
             "clip": self.models["clip"],
             "prompts": {
@@ -80,14 +83,14 @@ def read_export(warehouse: Warehouse, task: str, dataset: str) -> RetrievalExpor
             params={"dataset": dataset},
         ).to_arrow_table()
         models = _models(con, decisions)
-        definition = get_task(con, task)
+        definition, recorded = decided_task(con, task, dataset)
     stale = rows.filter(pc.is_null(rows["source_id"]))["episode_id"].to_pylist()
     if stale:
         raise ZsbrError(
             f"retrievals for task {task!r} name {len(stale)} episode(s) not in dataset {dataset!r} "
             f"(e.g. {stale[0]!r}): the retrieval is stale, rerun it"
         )
-    return RetrievalExport(decisions, rows, episodes, definition, models)
+    return RetrievalExport(decisions, rows, episodes, definition, recorded, models)
 
 
 def _joined(con, decisions: Decisions) -> pa.Table:

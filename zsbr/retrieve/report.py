@@ -148,17 +148,13 @@ def _table(rows: list[tuple[str, object]]) -> str:
 
 def render_report(con, task_name: str, dataset: str, gallery: int = 6) -> str:
     """The HTML page of the retrieval `zsbr retrieve` last wrote for (task, dataset)."""
-    from zsbr.retrieve.tasks import get_task, written_task
+    from zsbr.retrieve.tasks import LIVE_TASK_NOTE, decided_task
 
     metrics = retrieval_metrics(con, task_name, dataset)
     if metrics is None:
         raise ZsbrError(f"no retrieval of task {task_name!r} on dataset {dataset!r}: run `zsbr retrieve` first")
-    task = written_task(con, task_name, dataset)
-    notes = []
-    if task is None:
-        task = get_task(con, task_name)
-        notes.append("This retrieval was written before zsbr recorded the task that decided it: the Task table "
-                     "shows the task as it is now, which may differ. Rerun `zsbr retrieve` to record it.")
+    task, recorded = decided_task(con, task_name, dataset)
+    notes = [] if recorded else [LIVE_TASK_NOTE[0].upper() + LIVE_TASK_NOTE[1:] + "."]
     decisions = con.execute(
         "SELECT r.episode_id, r.margin, e.success_label, r.step_index FROM retrievals r LEFT JOIN episodes e "
         "USING (dataset, episode_id) WHERE r.task = $task AND r.dataset = $dataset ORDER BY r.margin DESC NULLS LAST",

@@ -175,6 +175,18 @@ def written_task(con, name: str, dataset: str) -> Task | None:
     return _from_row(json.loads(rows[0][0])) if rows else None
 
 
+# Said where a retrieval predates the record of the task that decided it (warehouse format 2).
+LIVE_TASK_NOTE = ("this retrieval was written before zsbr recorded the task that decided it: the task shown is the "
+                  "task as it is now, which may differ; rerun `zsbr retrieve` to record it")
+
+
+def decided_task(con, name: str, dataset: str) -> tuple[Task, bool]:
+    """The task that decided the retrieval of `name` on `dataset`, and whether it is the recorded
+    one (False: the retrieval predates the record, and this is the task as it stands now)."""
+    written = written_task(con, name, dataset)
+    return (written, True) if written is not None else (get_task(con, name), False)
+
+
 def list_tasks(con) -> list[Task]:
     """The catalog's tasks as jobs/tasks.toml has them now, then the user tasks stored (reads only)."""
     catalog = catalog_tasks()
