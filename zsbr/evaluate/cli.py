@@ -47,6 +47,8 @@ def run_evaluate(args) -> int:
         f"checkpoint step {s['checkpoint_step']}; {s['env_steps_per_s']:.0f} env steps/s; "
         f"saved {args.run}/eval/{report['name']}.json"
     )
+    if s["outcomes"]:
+        print("  where the object ended: " + ", ".join(f"{name} {count}" for name, count in s["outcomes"].items()))
     return 0
 
 

@@ -18,6 +18,7 @@ from tqdm import tqdm
 from zsbr.errors import ZsbrError
 from zsbr.evaluate.agent import Agent
 from zsbr.evaluate.env import make_env, observation, parse_env_meta
+from zsbr.evaluate.outcome import outcome_counts, trial_outcome
 from zsbr.evaluate.stats import wilson_interval
 from zsbr.sim.episode import IMAGE_SUFFIX, observe, reseed
 from zsbr.sim.render import camera_image
@@ -104,7 +105,8 @@ def policy_observation(env, obs_keys: tuple[str, ...], image_shapes: dict[str, t
 
 
 def rollout(env, agent: Agent, seed: int, horizon: int, frames: list | None = None) -> dict:
-    """One episode; stops at the first successful step or at the horizon."""
+    """One episode; stops at the first successful step or at the horizon, and says where the
+    task's object ended (zsbr.evaluate.outcome)."""
     reseed(env, seed)
     env.reset()
     agent.reset(seed)
@@ -117,7 +119,7 @@ def rollout(env, agent: Agent, seed: int, horizon: int, frames: list | None = No
         if env._check_success():
             success = True
             break
-    return {"success": success, "steps": steps, "return": total_reward}
+    return {"success": success, "steps": steps, "return": total_reward, "outcome": trial_outcome(env)}
 
 
 class _Worker:
@@ -220,6 +222,7 @@ def evaluate(job: EvalJobConfig, progress: bool = True) -> dict:
         "env_steps": env_steps,
         "wall_s": round(seconds, 2),
         "env_steps_per_s": round(env_steps / seconds, 2),
+        "outcomes": outcome_counts(results),
     }
     report = {"name": name, "config": asdict(job), "summary": summary, "trials": results}
     run_dir.write_json(eval_dir / f"{name}.json", report)
