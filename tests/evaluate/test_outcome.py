@@ -14,6 +14,7 @@ from zsbr.sim.generate import GenerateConfig, build_env
 CASES = [
     ("nut_assembly", "table", "square_peg", "round_peg"),
     ("can_pick", "start_bin", "target_bin", "elsewhere"),
+    ("office", "table", "tray", "table"),
 ]
 
 

@@ -79,6 +79,7 @@ def test_smoke_preset_writes_every_table_and_row_and_marks_tiny(tmp_path, capsys
                 continue
             assert len(success["per_run"]) == 1 and success["per_run"][0]["trials"] == 1
             assert success["steps"] == [5]
+            assert sum(success["outcomes"].values()) == 1, cell["cell"]
         else:
             assert "success" not in cell
     br = cells["table2/can_pick/behavior_retrieval"]["success"]["per_run"][0]["selection"]

@@ -7,6 +7,7 @@ from the env's final state:
   (above the table, in the gripper or falling) or `table`;
 - PickPlace*: per object, `target_bin` (its quadrant of bin2, robosuite's test), `other_bin`
   (another quadrant of bin2), `start_bin` (bin1) or `elsewhere` (the floor, the robot);
+- ZsbrOffice: `tray` (the box inside it), `lifted` or `table`;
 - other envs: None.
 """
 
@@ -25,6 +26,8 @@ def trial_outcome(env) -> str | None:
         return ",".join(_nut_outcome(env, nut.name) for nut in _active(env, env.nuts, "nut_id"))
     if name.startswith("PickPlace"):
         return ",".join(_object_outcome(env, obj.name) for obj in _active(env, env.objects, "object_id"))
+    if name == "ZsbrOffice":
+        return "tray" if env.box_in_tray() else _lifted_or_table(env, env.sim.data.body_xpos[env.cube_body_id])
     return None
 
 
@@ -38,6 +41,10 @@ def _nut_outcome(env, nut: str) -> str:
     for peg_id, peg in enumerate(("square_peg", "round_peg")):
         if env.on_peg(position, peg_id):
             return peg
+    return _lifted_or_table(env, position)
+
+
+def _lifted_or_table(env, position) -> str:
     return "lifted" if position[2] > env.table_offset[2] + LIFT_HEIGHT else "table"
 
 

@@ -2,8 +2,8 @@
 directories): results.json (every configured cell), results.md and results.html (the tables).
 
 Per cell: retrieval accuracy (correct / labelled, per dataset seed and pooled), BC success (per run,
-the mean with its range across seeds, and the pooled Wilson 95% interval), what was selected, the
-training steps and wall time, the paper's figure beside ours, and the command that reproduces it.
+the mean with its range across seeds, and the pooled Wilson 95% interval), where the trials left
+the task's object (zsbr.evaluate.outcome), what was selected, the training steps and wall time, the paper's figure beside ours, and the command that reproduces it.
 A cell computed with tiny random-weight models is marked TINY and not compared with the paper.
 Between rows of one group, a difference is called only where it holds on every seed pair.
 """
@@ -13,6 +13,7 @@ from __future__ import annotations
 import html
 import json
 import statistics
+from collections import Counter
 from pathlib import Path
 
 from zsbr import db
@@ -77,7 +78,8 @@ def _run_result(out: Path, plan: Plan) -> dict | None:
               "successes": None, "trials": None, "rate": None}
     if evals:
         s = json.loads(evals[-1].read_text())["summary"]
-        result.update(successes=s["successes"], trials=s["trials"], rate=s["success_rate"], env_name=s["env_name"])
+        result.update(successes=s["successes"], trials=s["trials"], rate=s["success_rate"], env_name=s["env_name"],
+                      outcomes=s.get("outcomes"))  # None: evaluated before trials recorded them
     return result
 
 
@@ -100,10 +102,18 @@ def _success(con, plan: Plan, cell: Cell) -> dict:
     pooled = {"successes": successes, "trials": trials, "value": successes / trials if trials else None,
               "ci95": list(wilson_interval(successes, trials)) if trials else None}
     tiny = any((r["selection"].get("retrieval") or {}).get("is_tiny_random") for r in runs)
-    return {"per_run": runs, **_spread([r["rate"] for r in runs]), "pooled": pooled, "missing": missing,
+    return {"per_run": runs, **_spread([r["rate"] for r in runs]), "pooled": pooled, "outcomes": _outcomes(runs),
+            "missing": missing,
             "nothing_retrieved": empty,
             "steps": sorted({r["steps"] for r in runs}), "train_wall_s": round(sum(r["train_wall_s"] for r in runs), 1),
             "tiny": tiny}
+
+
+def _outcomes(runs: list[dict]) -> dict[str, int] | None:
+    """Where the trials of every run left the task's object, summed; None unless every run says."""
+    if not runs or any(r.get("outcomes") is None for r in runs):
+        return None
+    return dict(sum((Counter(r["outcomes"]) for r in runs), Counter()).most_common())
 
 
 def _selected(success: dict) -> str:
@@ -209,8 +219,8 @@ def _figures(cell: dict) -> dict[str, str]:
     return out
 
 
-HEADERS = ("group", "row", "models", "accuracy", "paper accuracy", "success", "paper success", "selected",
-           "train steps", "train wall", "reproduce")
+HEADERS = ("group", "row", "models", "accuracy", "paper accuracy", "success", "paper success",
+           "where the trials ended", "selected", "train steps", "train wall", "reproduce")
 
 
 def _table_rows(results: dict, table: dict) -> list[list[str]]:
@@ -223,7 +233,7 @@ def _table_rows(results: dict, table: dict) -> list[list[str]]:
             (cell["models"] or "-") + (f" ({cell['crop']})" if cell["crop"] == "whole" else ""),
             figures.get("accuracy", "-"), figures["paper accuracy"] if "accuracy" in table["columns"] else "-",
             figures.get("success", "-"), figures["paper success"] if "success" in table["columns"] else "-",
-            cell.get("selected", "-"), ",".join(map(str, success.get("steps", []))) or "-",
+            ", ".join(f"{k} {v}" for k, v in (success.get("outcomes") or {}).items()) or "-", cell.get("selected", "-"), ",".join(map(str, success.get("steps", []))) or "-",
             f"{success['train_wall_s']:.0f} s" if success.get("per_run") else "-", f"`{cell['command']}`",
         ])
     return rows
