@@ -30,7 +30,7 @@ from tests.processes import Poller, zsbr_command  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
 from zsbr.ingest import IngestConfig, ingest_source  # noqa: E402
 from zsbr.models.tiny import write_random_models  # noqa: E402
-from zsbr.warehouse import Warehouse  # noqa: E402
+from zsbr.storage.warehouse import Warehouse  # noqa: E402
 
 RATE = re.compile(r"computed in ([\d.]+) s \(([\d.]+) frames/s\)")
 

@@ -39,7 +39,7 @@ from zsbr.entry import entry_point  # noqa: E402
 from zsbr.ingest import IngestConfig, ingest_source  # noqa: E402
 from zsbr.models import load_clip, load_detector  # noqa: E402
 from zsbr.models.tiny import write_random_models  # noqa: E402
-from zsbr.warehouse import Warehouse  # noqa: E402
+from zsbr.storage.warehouse import Warehouse  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 TASK = dict(detect="wooden peg", success="wooden square nut on wooden rod", failure="wooden rod")

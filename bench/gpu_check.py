@@ -32,7 +32,7 @@ from zsbr.entry import entry_point  # noqa: E402
 from zsbr.errors import ZsbrError  # noqa: E402
 from zsbr.ingest import IngestConfig, ingest_source  # noqa: E402
 from zsbr.models.tiny import write_random_models  # noqa: E402
-from zsbr.warehouse import Warehouse  # noqa: E402
+from zsbr.storage.warehouse import Warehouse  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 # fp32 on a GPU differs from the CPU by TF32 convolutions and other kernels; bf16 by its 8-bit mantissa.

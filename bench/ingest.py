@@ -99,7 +99,7 @@ def phase_read(path: str) -> dict:
 
 def phase_ingest(path: str, warehouse: str) -> dict:
     from zsbr.ingest import IngestConfig, ingest_source
-    from zsbr.warehouse import Warehouse
+    from zsbr.storage.warehouse import Warehouse
 
     started = time.perf_counter()
     summary = ingest_source(Warehouse(warehouse), IngestConfig("robomimic", path, "bench"), progress=False)
@@ -165,7 +165,7 @@ def phase_decode(root: str, rule: str) -> dict:
 def phase_ingest_lerobot(root: str, rule: str, warehouse: str) -> dict:
     import zsbr.ingest.lerobot  # noqa: F401  (imports outside the timing, as the decode phase's `import av`)
     from zsbr.ingest import IngestConfig, ingest_source
-    from zsbr.warehouse import Warehouse
+    from zsbr.storage.warehouse import Warehouse
 
     started = time.perf_counter()
     config = IngestConfig("lerobot", root, "bench", frames=rule, camera=LEROBOT_CAMERA)

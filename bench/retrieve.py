@@ -37,9 +37,9 @@ from bench.columns import format_columns  # noqa: E402
 from zsbr import db  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
 from zsbr.retrieve.retrieve import RetrieveConfig, retrieve  # noqa: E402
-from zsbr.db import insert, transaction  # noqa: E402
+from zsbr.storage.db import insert, transaction  # noqa: E402
 from zsbr.retrieve.tasks import Task, add_task  # noqa: E402
-from zsbr.warehouse import Warehouse  # noqa: E402
+from zsbr.storage.warehouse import Warehouse  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 BOXES, CROPS, DIM = 8, 8, 512

@@ -36,7 +36,7 @@ from zsbr.train.policy import BCRNNGMM  # noqa: E402
 from zsbr.train.selection import select  # noqa: E402
 from zsbr.train.sequences import SequenceDataset  # noqa: E402
 from zsbr.train.steps import StepsReader  # noqa: E402
-from zsbr.warehouse import Warehouse  # noqa: E402
+from zsbr.storage.warehouse import Warehouse  # noqa: E402
 
 
 def peak_rss_mb() -> float:

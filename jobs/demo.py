@@ -18,11 +18,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-from zsbr import db
+from zsbr.storage import db
 from zsbr.cli import main as zsbr
 from zsbr.entry import entry_point
 from zsbr.errors import ZsbrError
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 ROOT = Path(__file__).resolve().parent.parent
 JOBS = Path(__file__).resolve().parent

@@ -15,7 +15,7 @@ from zsbr.embed import EmbedConfig, run_embed
 from zsbr.embed.config import ENGINES
 from zsbr.entry import entry_point
 from zsbr.models import offline_fallback
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "embed.toml"
 

@@ -12,7 +12,7 @@ from pathlib import Path
 from zsbr.config import load_entries
 from zsbr.entry import entry_point
 from zsbr.ingest import IngestConfig, ingest_source
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "ingest.toml"
 

@@ -16,7 +16,7 @@ from tests.fixtures.models import tiny_models  # noqa: E402,F401  (session-scope
 from tests.fixtures.ray_cluster import ray_cluster  # noqa: E402,F401  (session-scoped local Ray, 2 CPUs)
 from tests.fixtures.ingested import ingest_robomimic  # noqa: E402
 from zsbr.embed.config import EmbedConfig  # noqa: E402
-from zsbr.warehouse import Warehouse  # noqa: E402
+from zsbr.storage.warehouse import Warehouse  # noqa: E402
 
 
 @pytest.fixture

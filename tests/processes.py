@@ -16,8 +16,8 @@ from pathlib import Path
 # appears; prints each answer and how long opening + querying took.
 POLLER = """
 import json, os, sys, time
-from zsbr import db
-from zsbr.warehouse import Warehouse
+from zsbr.storage import db
+from zsbr.storage.warehouse import Warehouse
 warehouse, query, stop, interval = Warehouse(sys.argv[1]), sys.argv[2], sys.argv[3], float(sys.argv[4])
 while not os.path.exists(stop):
     began = time.monotonic()

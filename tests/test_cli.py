@@ -8,7 +8,7 @@ import sys
 
 from tests.fixtures.robomimic import write_robomimic_hdf5
 from zsbr.cli import main
-from zsbr.warehouse import resolve_root
+from zsbr.storage.warehouse import resolve_root
 
 
 def test_warehouse_flag_beats_environment_beats_default(monkeypatch, tmp_path):

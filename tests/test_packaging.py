@@ -82,8 +82,8 @@ def test_installed_wheel_runs_the_pipeline_outside_the_repository(wheel, tmp_pat
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "ZSBR_WAREHOUSE", "VIRTUAL_ENV")}
     env["MUJOCO_GL"] = "egl"
     # the installed zsbr is imported, not this checkout's, and its modules read the installed files
-    probe = ("import zsbr, zsbr.catalog, zsbr.db, zsbr.schemas, zsbr.train.config as train; print(zsbr.__file__); "
-             "print(zsbr.db.SQL_DIR, zsbr.schemas.SCHEMA_DIR, zsbr.catalog.CATALOG_PATH, train.DEFAULT_CONFIG_PATH)")
+    probe = ("import zsbr, zsbr.catalog, zsbr.storage.db, zsbr.storage.schemas, zsbr.train.config as train; print(zsbr.__file__); "
+             "print(zsbr.storage.db.SQL_DIR, zsbr.storage.schemas.SCHEMA_DIR, zsbr.catalog.CATALOG_PATH, train.DEFAULT_CONFIG_PATH)")
     paths = run([python, "-c", probe], cwd=work, env=env).stdout.split()
     shipped = purelib / "zsbr" / "_shipped"
     assert paths == [str(p) for p in (purelib / "zsbr" / "__init__.py", shipped / "sql", shipped / "schemas",

@@ -7,7 +7,7 @@ import json
 import pyarrow as pa
 import pytest
 
-from zsbr import db, schemas
+from zsbr.storage import db, schemas
 from zsbr.errors import ZsbrError
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-from zsbr import db
+from zsbr.storage import db
 
 _CREATE = re.compile(r"^CREATE OR REPLACE (VIEW|MACRO) (\w+)", re.MULTILINE)
 

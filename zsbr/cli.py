@@ -13,7 +13,7 @@ import os
 import sys
 
 from zsbr.entry import entry_point
-from zsbr.warehouse import DEFAULT_LOCK_TIMEOUT_S, LOCK_TIMEOUT_ENV_VAR
+from zsbr.storage.warehouse import DEFAULT_LOCK_TIMEOUT_S, LOCK_TIMEOUT_ENV_VAR
 
 COMMAND_MODULES = (
     "zsbr.ingest.cli",

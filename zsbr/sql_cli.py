@@ -13,9 +13,9 @@ import sys
 
 import duckdb
 
-from zsbr import db
+from zsbr.storage import db
 from zsbr.errors import ZsbrError
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 PROTECTED_TABLES = ("boxes", "crops", "frame_embeds", "models", "embed_runs")
 WRITING = {

@@ -9,8 +9,8 @@ def register(subparsers, common) -> None:
 
 
 def run(args) -> int:
-    from zsbr import db
-    from zsbr.warehouse import FORMAT_VERSION, Warehouse
+    from zsbr.storage import db
+    from zsbr.storage.warehouse import FORMAT_VERSION, Warehouse
 
     warehouse = Warehouse(args.warehouse)
     with db.write(warehouse):  # a write connection migrates what is older

@@ -33,6 +33,6 @@ def counter():
 
 @pytest.fixture
 def warehouse_factory(tmp_path):
-    from zsbr.warehouse import Warehouse
+    from zsbr.storage.warehouse import Warehouse
 
     return lambda name: Warehouse(tmp_path / name)

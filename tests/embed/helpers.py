@@ -7,7 +7,7 @@ import io
 import numpy as np
 from PIL import Image
 
-from zsbr import db
+from zsbr.storage import db
 
 
 def rows(warehouse, sql, params=None) -> list[tuple]:

@@ -15,7 +15,8 @@ import pytest
 
 from tests.embed.helpers import assert_rows_close, frame_image, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
-from zsbr import __version__, catalog, db
+from zsbr import __version__, catalog
+from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.embed import run_embed
 from zsbr.embed.config import detector_num_patches

@@ -7,7 +7,7 @@ import pytest
 
 from tests.embed.helpers import assert_rows_close, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
-from zsbr import db
+from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.embed import fill_missing_crops, run_embed
 from zsbr.errors import ZsbrError

@@ -8,7 +8,7 @@ from tests.evaluate.lift import write_lift_hdf5
 from tests.fixtures.ingested import ingest_file
 from zsbr.train.config import TrainConfig, build_config
 from zsbr.train.trainer import train
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ from zsbr.train import checkpoint, run_dir
 from zsbr.train.config import TrainConfig, build_config
 from zsbr.train.steps import StepsReader
 from zsbr.train.trainer import train
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 SIZE = 24
 

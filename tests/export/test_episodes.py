@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 
 from tests.export.conftest import PROMPTS, TASK
 from tests.export.helpers import export
-from zsbr import db
+from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.retrieve.decisions import TINY_WARNING
 from zsbr.retrieve.tasks import LIVE_TASK_NOTE, add_task, get_task

@@ -17,7 +17,7 @@ from tests.fixtures.robomimic import write_robomimic_hdf5
 from zsbr.cli import main
 from zsbr.entry import entry_point
 from zsbr.ingest.robomimic import RobomimicSource
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 
 def run_cli(capsys, *argv) -> tuple[int, str]:

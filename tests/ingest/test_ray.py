@@ -18,7 +18,7 @@ from zsbr.errors import ZsbrError
 from zsbr.ingest import IngestConfig, ingest_source
 from zsbr.train.selection import dataset_episodes
 from zsbr.train.steps import StepsReader
-from zsbr.warehouse import MANIFEST_FILE, PART_FILE, SOURCE_TABLES, TABLE_FILE, Warehouse, table_files
+from zsbr.storage.warehouse import MANIFEST_FILE, PART_FILE, SOURCE_TABLES, TABLE_FILE, Warehouse, table_files
 
 
 def read_source_table(partition, table: str) -> pa.Table:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from zsbr import db
+from zsbr.storage import db
 from zsbr.ingest import IngestConfig, ingest_source
 
 

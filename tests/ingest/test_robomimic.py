@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from tests.fixtures.robomimic import ENV_ARGS, MODEL_XML, write_robomimic_hdf5, write_robosuite_raw_hdf5
-from zsbr import db
+from zsbr.storage import db
 from zsbr.ingest import IngestConfig, ingest_source
 
 

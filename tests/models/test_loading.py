@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from zsbr import db
+from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.models import load_clip, load_detector, register, resolve_model
 from zsbr.models.tiny import TINY_MARKER, write_tiny_models

@@ -16,10 +16,10 @@ import pytest
 
 from tests.fixtures.ingested import ingest_file
 from tests.fixtures.robomimic import write_robomimic_hdf5
-from zsbr import db
+from zsbr.storage import db
 from zsbr.embed.config import EmbedConfig
 from zsbr.embed.job import run_embed
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 TOP_K = 16
 K_CROP = 4

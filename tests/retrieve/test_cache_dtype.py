@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from zsbr import db
+from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.embed import EmbedConfig, run_embed
 from zsbr.errors import ZsbrError

@@ -14,7 +14,7 @@ from html.parser import HTMLParser
 import numpy as np
 from PIL import Image
 
-from zsbr import db
+from zsbr.storage import db
 from zsbr.cli import main
 
 CHROMIUM_FLAGS = [

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from html.parser import HTMLParser
 
-from zsbr import db
+from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.retrieve.prompts import embed_task_prompts
 from zsbr.retrieve.tasks import Task, add_task

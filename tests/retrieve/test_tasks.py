@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from zsbr import catalog, db
+from zsbr import catalog
+from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.tasks import Task, add_task, catalog_tasks, get_task, list_tasks, remove_task

@@ -163,7 +163,7 @@ def test_rows_of_different_model_keys_never_mix(cached_warehouse, con, tiny, tin
     con.close()
     run_embed(cached_warehouse, EmbedConfig("demo", detector=tiny_models["owlvit"], clip=tiny_models["clip"],
                                             dtype="bf16", top_k=4, k_crop=2), progress=False)
-    from zsbr import db
+    from zsbr.storage import db
 
     con = db.connect(cached_warehouse)
     detector16, clip16 = load_detector(tiny_models["owlvit"], "bf16"), load_clip(tiny_models["clip"], "bf16")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tests.fixtures.ingested import ingest_file
-from zsbr.atomic import TMP_MARK
+from zsbr.storage.atomic import TMP_MARK
 from zsbr.cli import main
 from zsbr.errors import ZsbrError
 from zsbr.sim import envs

@@ -23,7 +23,7 @@ from zsbr.train.sequences import SequenceDataset
 from zsbr.train.steps import StepsReader
 from zsbr.train.trainer import resume, train
 from zsbr.sim.generate import GenerateConfig, generate
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
 COPY_NOISE = 0.05  # std added to the copies' observations and actions

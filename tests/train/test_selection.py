@@ -5,7 +5,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from tests.train.conftest import DATASET, LENGTHS
-from zsbr import db
+from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.train.selection import select
 from zsbr.train.steps import StepsReader

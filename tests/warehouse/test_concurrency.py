@@ -17,7 +17,7 @@ from tests.fixtures.ingested import LENGTHS, ingest_robomimic
 from tests.processes import run_zsbr, wait_for_progress, zsbr_command
 from tests.warehouse.conftest import BIG_COUNTS
 from zsbr.embed import EmbedConfig, run_embed
-from zsbr.warehouse import STAGING_DIR, Warehouse
+from zsbr.storage.warehouse import STAGING_DIR, Warehouse
 
 CACHE = {t: f"SELECT * FROM {t} ORDER BY ALL" for t in ("boxes", "crops", "frame_embeds")}
 COUNTS = "SELECT (SELECT count(*) FROM episodes), (SELECT count(*) FROM steps), (SELECT count(*) FROM frames)"

@@ -5,7 +5,7 @@ from __future__ import annotations
 from zsbr.config import config_fields, default_of
 from zsbr.embed.config import ENGINES, EmbedConfig
 from zsbr.errors import ZsbrError
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 
 def _default(name: str):

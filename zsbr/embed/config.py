@@ -11,7 +11,7 @@ from zsbr.errors import ZsbrError
 from zsbr.frames import FrameSelection
 from zsbr.models.identity import DEFAULT_CLIP, DEFAULT_DETECTOR
 from zsbr.models.loading import check_dtype_device
-from zsbr.warehouse import check_identifier
+from zsbr.storage.warehouse import check_identifier
 
 ENGINES = ("local", "ray")
 DEFAULT_BATCH_SIZE = {"cpu": 8, "cuda": 64}  # frames per batch when none is given, per device

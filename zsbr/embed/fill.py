@@ -12,14 +12,14 @@ from dataclasses import dataclass
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from zsbr import db
+from zsbr.storage import db
 from zsbr.embed.config import DEFAULT_BATCH_SIZE
 from zsbr.embed.mapper import EmbedMapper
 from zsbr.embed.reader import FRAME_KEY, plan_crops
 from zsbr.embed.runner import drive
 from zsbr.errors import ZsbrError
 from zsbr.models import load_clip
-from zsbr.warehouse import check_identifier
+from zsbr.storage.warehouse import check_identifier
 
 REQUEST_COLUMNS = (*FRAME_KEY, "detector_key", "rank", "clip_key")
 

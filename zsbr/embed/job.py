@@ -16,7 +16,8 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field, replace
 
-from zsbr import catalog, db
+from zsbr import catalog
+from zsbr.storage import db
 from zsbr.embed import runs
 from zsbr.embed.config import EmbedConfig, detector_num_patches
 from zsbr.embed.frames import selected_frames_sql
@@ -25,7 +26,7 @@ from zsbr.embed.reader import plan_embed
 from zsbr.embed.runner import drive
 from zsbr.errors import ZsbrError
 from zsbr.models import choose_dtype, load_clip, load_detector, register, resolve_model
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 TINY_WARNING = "WARNING: tiny random-weight models: every score made from this cache is meaningless"
 

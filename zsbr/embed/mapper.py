@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-from zsbr import schemas
+from zsbr.storage import schemas
 from zsbr.embed.reader import FRAME_KEY, WorkFrame
 from zsbr.embed.runs import drop_command
 from zsbr.errors import ZsbrError

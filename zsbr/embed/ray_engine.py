@@ -31,7 +31,7 @@ from zsbr.embed.reader import planned_frames, work_frame
 from zsbr.embed.writer import CacheWriter
 from zsbr.errors import ZsbrError
 from zsbr.ray_support import ray_session
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 READ_BATCHES_PER_TASK = 1  # model batches per read task (and per actor task: rows come back per task)
 READ_CPUS = 0.25  # per read task: decoding Parquet pages is light next to the models
@@ -140,7 +140,7 @@ def batch_to_rows(batch: pa.Table):
 
 def read_frames(plan: pa.Table, warehouse_root: str) -> pa.Table:
     """A Ray read task: the encoded images of a slice of the plan (db.sources: no lock taken)."""
-    from zsbr import db
+    from zsbr.storage import db
 
     started = time.perf_counter()
     cursor = db.sources(Warehouse(warehouse_root))

@@ -132,7 +132,7 @@ def read_batches(warehouse, plan: pa.Table, batch_size: int) -> Iterator[list[Wo
     Reads the source Parquet files through a connection of its own that holds no lock on the
     warehouse database, so commits and other jobs' reads go on while this streams.
     """
-    from zsbr import db
+    from zsbr.storage import db
 
     cursor = db.sources(warehouse)
     try:

@@ -6,7 +6,7 @@ from tqdm import tqdm
 
 from zsbr.embed.reader import read_batches
 from zsbr.embed.writer import CacheWriter
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 
 def drive(warehouse: Warehouse, plan, mapper, batch_size: int, desc: str, progress: bool = True) -> dict[str, int]:

@@ -19,7 +19,8 @@ import uuid
 from dataclasses import dataclass, field, fields
 from datetime import datetime, timezone
 
-from zsbr import __version__, db
+from zsbr import __version__
+from zsbr.storage import db
 from zsbr.errors import ZsbrError
 
 OBJECTNESS = "objectness"

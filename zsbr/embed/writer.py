@@ -15,9 +15,9 @@ import time
 
 import pyarrow as pa
 
-from zsbr import db
+from zsbr.storage import db
 from zsbr.embed.mapper import CACHE_TABLES, EmbedRows
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 MAX_QUEUED_BATCHES = 4  # the runner waits when this many batches wait for a commit (bounded memory)
 _DONE = object()

@@ -29,7 +29,7 @@ def run(args) -> int:
     from zsbr.experiment.config import load
     from zsbr.experiment.plan import Plan
     from zsbr.experiment.runner import ExperimentJob, run_experiment
-    from zsbr.warehouse import Warehouse
+    from zsbr.storage.warehouse import Warehouse
 
     job = ExperimentJob(args.file, args.preset, tuple(args.only), tuple(args.force), args.workers,
                         args.data, args.runs, args.reports)

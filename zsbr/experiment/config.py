@@ -14,7 +14,7 @@ from zsbr import resources
 from zsbr.config import build, read_file
 from zsbr.errors import ZsbrError
 from zsbr.sim.envs import SIM_TASKS
-from zsbr.warehouse import check_identifier
+from zsbr.storage.warehouse import check_identifier
 
 METHODS = ("all", "success_only", "retrieved", "behavior_retrieval")
 COLUMNS = ("accuracy", "success")

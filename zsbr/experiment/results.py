@@ -16,13 +16,13 @@ import statistics
 from collections import Counter
 from pathlib import Path
 
-from zsbr import db
-from zsbr.atomic import atomic_output
+from zsbr.storage import db
+from zsbr.storage.atomic import atomic_output
 from zsbr.evaluate.stats import wilson_interval
 from zsbr.experiment.plan import Cell, Plan
 from zsbr.retrieve.decisions import TINY_WARNING
 from zsbr.train import run_dir
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 ACCURACY_SQL = """
 SELECT r.retrieved, e.success_label AND e.task = $task AS is_success, r.detector_key, r.clip_key

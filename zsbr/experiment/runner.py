@@ -19,7 +19,7 @@ from zsbr.errors import ZsbrError
 from zsbr.experiment import results, stages
 from zsbr.experiment.config import load
 from zsbr.experiment.plan import Plan
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 
 @dataclass(frozen=True)

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import h5py
 
-from zsbr import db
+from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.experiment.plan import Instance, Plan, Run
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 NOTHING_RETRIEVED = "the retrieval chose no episodes"
 

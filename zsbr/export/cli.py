@@ -5,7 +5,7 @@ from __future__ import annotations
 from zsbr.config import config_fields
 from zsbr.errors import ZsbrError
 from zsbr.export.config import FORMATS
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 
 def register(subparsers, common) -> None:

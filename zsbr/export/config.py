@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from zsbr.errors import ZsbrError
-from zsbr.warehouse import check_identifier
+from zsbr.storage.warehouse import check_identifier
 
 FORMATS = ("robomimic", "episodes", "parquet")
 EPISODES_SUFFIXES = (".json", ".csv")

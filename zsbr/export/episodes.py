@@ -17,7 +17,7 @@ import csv
 import json
 from pathlib import Path
 
-from zsbr.atomic import atomic_output
+from zsbr.storage.atomic import atomic_output
 from zsbr.export.reader import RetrievalExport
 
 FORMAT = "zsbr-episodes"

@@ -14,7 +14,7 @@ from zsbr.export.reader import read_export
 from zsbr.export.robomimic import export_robomimic
 from zsbr.retrieve.decisions import TINY_WARNING
 from zsbr.retrieve.tasks import LIVE_TASK_NOTE
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 
 @dataclass

@@ -15,11 +15,11 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 import zsbr
-from zsbr import db
+from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.decisions import TINY_WARNING, Decisions, read_decisions
 from zsbr.retrieve.tasks import LIVE_TASK_NOTE, Task, decided_task
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 # episodes columns not exported: the key (already there) and model_file, the MJCF XML kept to
 # replay an episode (tens of kB per episode; read it from the episodes view where needed).

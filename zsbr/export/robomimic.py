@@ -25,7 +25,7 @@ import h5py
 import numpy as np
 
 from zsbr.errors import ZsbrError
-from zsbr.atomic import atomic_output, exclusive
+from zsbr.storage.atomic import atomic_output, exclusive
 from zsbr.export.config import ExportConfig
 from zsbr.export.reader import RetrievalExport
 from zsbr.ingest.robomimic import RobomimicSource

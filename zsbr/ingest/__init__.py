@@ -13,10 +13,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from zsbr import db
+from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.ingest.writer import SourceWriter, source_id_for
-from zsbr.warehouse import MANIFEST_FILE, READABLE_PARTITION_VERSIONS, Warehouse, check_identifier
+from zsbr.storage.warehouse import MANIFEST_FILE, READABLE_PARTITION_VERSIONS, Warehouse, check_identifier
 
 FORMATS = ("robomimic", "rlds", "lerobot")
 

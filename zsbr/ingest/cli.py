@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from zsbr.config import config_fields, default_of
 from zsbr.ingest import ENGINES, IngestConfig, ingest_source
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 
 def _default(name: str):

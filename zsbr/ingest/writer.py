@@ -22,10 +22,11 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from zsbr import __version__, schemas
+from zsbr import __version__
+from zsbr.storage import schemas
 from zsbr.errors import ZsbrError
 from zsbr.ingest.episode import Episode, frames_table, steps_table
-from zsbr.warehouse import (
+from zsbr.storage.warehouse import (
     MANIFEST_FILE, PART_FILE, PARTITION_FORMAT_VERSION, SOURCE_TABLES, TABLE_FILE, Warehouse, table_files,
 )
 

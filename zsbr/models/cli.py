@@ -28,9 +28,9 @@ def run_tiny(args) -> int:
 
 
 def run_list(args) -> int:
-    from zsbr import db
+    from zsbr.storage import db
     from zsbr.embed.runs import settings_summary
-    from zsbr.warehouse import Warehouse
+    from zsbr.storage.warehouse import Warehouse
 
     with db.read(Warehouse(args.warehouse)) as con:
         con.sql(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pyarrow as pa
 
-from zsbr import schemas
+from zsbr.storage import schemas
 
 
 def register(con, *models) -> None:

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import argparse
 
-from zsbr import catalog, db
+from zsbr import catalog
+from zsbr.storage import db
 from zsbr.config import config_fields, default_of
 from zsbr.retrieve.retrieve import RetrieveConfig
 from zsbr.retrieve.tasks import CROPS, NO_DETECTION_RULES
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 
 def register(subparsers, common) -> None:

@@ -1,7 +1,7 @@
 """Reading a written retrieval back: a task's `retrievals` rows on one dataset, and the one model
 pair that decided them (training selects from it, export writes it out).
 
-Reads only: the caller passes a read connection (`zsbr.db.read`).
+Reads only: the caller passes a read connection (`zsbr.storage.db.read`).
 """
 
 from __future__ import annotations

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from zsbr import db
+from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.models import ModelRef, choose_dtype, load_clip, load_detector, resolve_model
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 _CACHED_RUNS = """
 SELECT DISTINCT d.name_or_path, c.name_or_path, r.detector_key, r.clip_key

@@ -9,7 +9,7 @@ from __future__ import annotations
 import contextlib
 from datetime import datetime, timezone
 
-from zsbr.db import insert, transaction
+from zsbr.storage.db import insert, transaction
 
 
 def embed_prompts(con, model_key: str, texts: list[str], encode) -> int:

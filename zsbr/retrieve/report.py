@@ -18,7 +18,7 @@ import io
 import math
 from pathlib import Path
 
-from zsbr.atomic import atomic_output
+from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.metrics import retrieval_metrics
 from zsbr.retrieve.retrieve import tiny_models

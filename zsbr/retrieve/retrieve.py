@@ -16,13 +16,13 @@ from datetime import datetime, timezone
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from zsbr import db, schemas
-from zsbr.db import insert, transaction
+from zsbr.storage import db, schemas
+from zsbr.storage.db import insert, transaction
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.models import retrieval_models
 from zsbr.retrieve.prompts import embed_task_prompts
 from zsbr.retrieve.tasks import Task, get_task, sync_catalog
-from zsbr.warehouse import Warehouse, check_identifier
+from zsbr.storage.warehouse import Warehouse, check_identifier
 
 _EPISODE_SCORES = """
 SELECT * FROM task_episode_scores

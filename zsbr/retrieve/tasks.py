@@ -15,11 +15,12 @@ from dataclasses import asdict, dataclass, fields
 from datetime import datetime, timezone
 from functools import cached_property
 
-from zsbr import catalog, schemas
-from zsbr.db import ensure_table, insert, transaction
+from zsbr import catalog
+from zsbr.storage import schemas
+from zsbr.storage.db import ensure_table, insert, transaction
 from zsbr.errors import ZsbrError
 from zsbr.frames import ScoreAggregation
-from zsbr.warehouse import check_identifier
+from zsbr.storage.warehouse import check_identifier
 
 CROPS = ("box", "whole")
 NO_DETECTION_RULES = ("failure", "whole_image")

@@ -17,7 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from zsbr.atomic import atomic_output
+from zsbr.storage.atomic import atomic_output
 from zsbr.sim.episode import Episode
 
 

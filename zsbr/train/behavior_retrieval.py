@@ -31,14 +31,14 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import torch
 
-from zsbr.atomic import atomic_output
+from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
 from zsbr.train import run_dir
 from zsbr.train.config import TrainConfig
 from zsbr.train.selection import Selection, dataset_episodes, of_episodes, select as select_episodes
 from zsbr.train.steps import StepsReader
 from zsbr.train.vae import StateActionVAE, train_vae
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 VAE_FILE = "vae.pt"
 SCORES_FILE = "scores.parquet"

@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from zsbr import __version__
-from zsbr.atomic import atomic_output
+from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
 from zsbr.train.config import TrainConfig
 from zsbr.train.normalize import ObsNormalizer

@@ -32,7 +32,7 @@ def register(subparsers, common) -> None:
 def run(args) -> int:
     from zsbr.train.config import build_config
     from zsbr.train.trainer import resume, train
-    from zsbr.warehouse import Warehouse
+    from zsbr.storage.warehouse import Warehouse
 
     if args.resume:
         given = [f"--{name}" for name in RUN_OPTIONS if getattr(args, name) is not None]

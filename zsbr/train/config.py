@@ -15,9 +15,9 @@ from pathlib import Path
 
 from zsbr import config as config_files
 from zsbr import resources
-from zsbr.atomic import atomic_output
+from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
-from zsbr.warehouse import check_identifier
+from zsbr.storage.warehouse import check_identifier
 
 SELECTIONS = ("all", "success_only", "retrieved", "behavior_retrieval")
 DEFAULT_CONFIG_PATH = resources.train_config_path("bc_rnn_gmm")

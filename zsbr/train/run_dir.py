@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from zsbr.atomic import atomic_output
+from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
 
 CONFIG_FILE = "config.json"

@@ -11,10 +11,10 @@ from dataclasses import dataclass, field
 
 import pyarrow.dataset as pads
 
-from zsbr import db
+from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.decisions import TINY_WARNING, read_decisions
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 
 @dataclass

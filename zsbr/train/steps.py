@@ -17,7 +17,7 @@ import pyarrow.compute as pc
 import pyarrow.dataset as pads
 
 from zsbr.errors import ZsbrError
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 OBS_PREFIX = "obs_"
 

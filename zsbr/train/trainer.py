@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from zsbr.atomic import atomic_output
+from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
 from zsbr.train import behavior_retrieval, checkpoint, run_dir
 from zsbr.train.behavior_retrieval import Retrieval
@@ -34,7 +34,7 @@ from zsbr.train.policy import BCRNNGMM
 from zsbr.train.selection import TINY_WARNING, Selection, select
 from zsbr.train.sequences import SequenceDataset
 from zsbr.train.steps import StepsReader
-from zsbr.warehouse import Warehouse
+from zsbr.storage.warehouse import Warehouse
 
 
 @dataclass

@@ -20,7 +20,7 @@ from pathlib import Path
 from filelock import FileLock
 
 from zsbr.errors import ZsbrError
-from zsbr.warehouse import wait_for_lock
+from zsbr.storage.warehouse import wait_for_lock
 
 TMP_MARK = ".zsbr-tmp-"
 

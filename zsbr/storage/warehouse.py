@@ -3,7 +3,7 @@
 Layout (all under one root, default ./warehouse, or --warehouse DIR / ZSBR_WAREHOUSE):
 
     sources/<dataset>/<source_id>/   one ingested source: episodes/steps/frames Parquet + _SOURCE.json
-    zsbr.duckdb                      DuckDB database: derived tables and the views of sql/ (zsbr.db)
+    zsbr.duckdb                      DuckDB database: derived tables and the views of sql/ (zsbr.storage.db)
     .staging/<job_id>/               what one live job is writing; <job_id>.lock is held while it lives
     .locks/                          one lock file per partition, held while a job writes it
 
@@ -31,7 +31,7 @@ from filelock import FileLock, Timeout
 
 from zsbr.errors import ZsbrError
 
-FORMAT_VERSION = 3  # of the warehouse as a whole (zsbr.db checks it on every open and migrates)
+FORMAT_VERSION = 3  # of the warehouse as a whole (zsbr.storage.db checks it on every open and migrates)
 PARTITION_FORMAT_VERSION = 2  # of a source partition's files (_SOURCE.json records it); 2: tables in parts
 READABLE_PARTITION_VERSIONS = (1, 2)  # 1 has only {table}.parquet, which 2 reads as a table of one part
 DEFAULT_ROOT = "warehouse"
@@ -91,7 +91,7 @@ class Warehouse:
     """Paths, job-owned staging and atomic partition commits for one warehouse root.
 
     Constructing one writes nothing: a reader only resolves paths. Writing jobs call
-    `prepare_for_writing()` (zsbr.db does so for every write connection).
+    `prepare_for_writing()` (zsbr.storage.db does so for every write connection).
     """
 
     def __init__(self, root: str | os.PathLike | None = None):

@@ -29,9 +29,10 @@ from pathlib import Path
 import duckdb
 import pyarrow as pa
 
-from zsbr import resources, schemas
+from zsbr import resources
+from zsbr.storage import migrations, schemas
 from zsbr.errors import ZsbrError
-from zsbr.warehouse import FORMAT_VERSION, NOTICE_AFTER_S, SOURCE_TABLES, Warehouse, lock_timeout_s
+from zsbr.storage.warehouse import FORMAT_VERSION, NOTICE_AFTER_S, SOURCE_TABLES, Warehouse, lock_timeout_s
 
 SQL_DIR = resources.sql_dir()
 # The files of sql/ in load order, each after the objects it reads; the layers run sources ->
@@ -204,35 +205,10 @@ def _migrate(con, warehouse: Warehouse, version: int) -> None:
     """Bring an older warehouse to FORMAT_VERSION, one step at a time, each in one transaction."""
     while version < FORMAT_VERSION:
         with transaction(con):
-            MIGRATIONS[version](con, warehouse)
+            migrations.MIGRATIONS[version](con, warehouse)
             version += 1
             _set_meta(con, format_version=str(version))
         print(f"zsbr: migrated warehouse {warehouse.root} to format {version}", file=sys.stderr)
-
-
-def _migrate_1_to_2(con, warehouse: Warehouse) -> None:
-    """Format 2 adds the meta table, job-owned staging and embed_runs (filled from the old run logs)."""
-    from zsbr.embed.runs import import_legacy_runs
-
-    for table in derived_tables():
-        ensure_table(con, table)
-    import_legacy_runs(con, warehouse)
-
-
-def _migrate_2_to_3(con, warehouse: Warehouse) -> None:
-    """Format 3: tasks rows carry their parsed score aggregation (aggregate, last_n); retrievals
-    rows name the frame and box each decision shows (NULL in the rows written before); the task
-    each retrieval was decided with is recorded in retrieval_tasks (created with the views)."""
-    from zsbr.retrieve.tasks import rewrite_tasks_table
-
-    rewrite_tasks_table(con)
-    con.execute("ALTER TABLE retrievals RENAME TO retrievals_format_2")
-    ensure_table(con, "retrievals")
-    con.execute("INSERT INTO retrievals BY NAME SELECT * FROM retrievals_format_2")
-    con.execute("DROP TABLE retrievals_format_2")
-
-
-MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3}  # from version N to N + 1
 
 
 def views_fingerprint(warehouse: Warehouse) -> str:
