@@ -10,7 +10,7 @@ from tests.fixtures.ingested import LENGTHS, ingest_robomimic
 from zsbr import catalog
 from zsbr.embed import run_embed
 from zsbr.errors import ZsbrError
-from zsbr.models import load_clip, load_detector
+from zsbr.models import load_clip, load_detector, loading
 
 NUM_FRAMES = len(LENGTHS)  # default rule: the last frame of each episode
 
@@ -98,6 +98,24 @@ def test_more_crops_or_another_clip_reuse_the_cached_boxes(ingested, tiny_config
     run_embed(fresh, tiny_config(k_crop=5), progress=False)
     query = "SELECT * FROM crops WHERE clip_key LIKE '%fp32' ORDER BY ALL"
     assert_rows_close(rows(ingested, query), rows(fresh, query))
+
+
+def test_the_default_is_fp32_on_every_cpu_and_the_summary_says_which_dtype(ingested, tiny_config, monkeypatch):
+    monkeypatch.setattr(loading, "cpu_flags", lambda: {"avx2", "amx_bf16"})  # a host that runs bf16 fast
+    summary = run_embed(ingested, tiny_config(top_k=4, k_crop=1), progress=False)
+    assert summary.detector_key.endswith(":fp32") and summary.clip_key.endswith(":fp32")
+    text = str(summary)
+    assert "dtype    fp32 (auto" in text
+    assert "this CPU has amx_bf16: --dtype bf16 would run faster and builds a different cache" in text
+
+    monkeypatch.setattr(loading, "cpu_flags", lambda: {"avx2"})  # a host without: the same cache, no note
+    again = run_embed(ingested, tiny_config(top_k=4, k_crop=1), progress=False)
+    assert again.count_planned == 0 and again.detector_key == summary.detector_key
+    assert "dtype    fp32 (auto" in str(again) and "--dtype bf16" not in str(again)
+
+    bf16 = run_embed(ingested, tiny_config(top_k=4, k_crop=1, dtype="bf16"), progress=False)
+    assert bf16.detector_key.endswith(":bf16") and bf16.count_planned == NUM_FRAMES
+    assert "dtype    bf16 (as asked)" in str(bf16) and "bf16 rows differ from the fp32 reference" in str(bf16)
 
 
 @pytest.mark.parametrize(

@@ -6,6 +6,7 @@ from zsbr.config import config_fields, default_of
 from zsbr.embed.config import ENGINES, EmbedConfig
 from zsbr.errors import ZsbrError
 from zsbr.storage.warehouse import Warehouse
+from zsbr.models.loading import DEVICES, DTYPE_CHOICES
 
 
 def _default(name: str):
@@ -22,10 +23,11 @@ def register(subparsers, common) -> None:
     parser.add_argument("--detector", default=_default("detector"), help="OWL-ViT / OWLv2 hub name or directory")
     parser.add_argument("--clip", default=_default("clip"), help="CLIP hub name or directory")
     parser.add_argument(
-        "--dtype", choices=("auto", "fp32", "bf16", "fp16"), default=_default("dtype"),
-        help="auto (default): bf16 on a GPU or a CPU with AMX / AVX512-BF16, else fp32",
+        "--dtype", choices=DTYPE_CHOICES, default=_default("dtype"),
+        help="auto (default): fp32 on a CPU, whatever its instructions (bf16: --dtype bf16, a cache of its own); "
+        "bf16 on a GPU (fp16 on one without bf16)",
     )
-    parser.add_argument("--device", choices=("cpu", "cuda"), default=_default("device"))
+    parser.add_argument("--device", choices=DEVICES, default=_default("device"))
     parser.add_argument(
         "--top-k", type=int, default=_default("top_k"), help=f"candidate boxes cached per frame (default {_default('top_k')})"
     )

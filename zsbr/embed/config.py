@@ -24,7 +24,7 @@ class EmbedConfig:
     clip: str = DEFAULT_CLIP  # hub name or local directory
     frames: str = "last"  # frame selection: last | stride:N | all | steps:I,J,... (zsbr.frames)
     camera: str | None = None  # None: the dataset's only camera
-    dtype: str = "auto"  # auto | fp32 | bf16 | fp16 (GPU); auto: resolved once per run (models.choose_dtype)
+    dtype: str = "auto"  # auto | fp32 | bf16 | fp16 (GPU); auto: fp32 on a CPU, bf16 on a GPU (models.choose_dtype)
     device: str = "cpu"  # cpu | cuda
     top_k: int = 32  # candidate boxes cached per frame
     k_crop: int = 8  # of those, the best ones whose crops CLIP embeds

@@ -4,9 +4,10 @@ Plan what is missing for (dataset, camera, frame selection, detector key, CLIP k
 if anything is, build the models and run reader -> mapper -> writer over it. A second run with
 the same settings plans nothing and loads no model; a larger --top-k or --all-patches adds the
 missing ranks to the cached frames. Each run's settings and counts are recorded in the
-`embed_runs` table (zsbr.embed.runs). `--dtype auto` is resolved once, first: the model keys
-carry the dtype. Engines: `local` (this process, runner.py) or `ray` (ray_engine.py: the same
-plan, mapper and writer, the mapper in a Ray Data actor pool).
+`embed_runs` table (zsbr.embed.runs). `--dtype auto` is resolved once, first (fp32 on a CPU,
+whatever the host): the model keys carry the dtype, and the summary says which it was.
+Engines: `local` (this process, runner.py) or `ray` (ray_engine.py: the same plan, mapper and
+writer, the mapper in a Ray Data actor pool).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from zsbr.embed.mapper import CACHE_TABLES, EmbedMapper
 from zsbr.embed.reader import plan_embed
 from zsbr.embed.runner import drive
 from zsbr.errors import ZsbrError
-from zsbr.models import choose_dtype, load_clip, load_detector, register, resolve_model
+from zsbr.models import choose_dtype, dtype_note, load_clip, load_detector, register, resolve_model
 from zsbr.storage.warehouse import Warehouse
 
 TINY_WARNING = "WARNING: tiny random-weight models: every score made from this cache is meaningless"
@@ -48,6 +49,7 @@ class EmbedSummary:
     extended: dict = field(default_factory=dict)  # boxes a frame had -> frames that got the missing ranks
     run_id: str = ""  # embed_runs.run_id
     dtype: str = ""  # the dtype the models ran in, and why (auto's choice)
+    dtype_note: str = ""  # what that dtype means for the cache (models.dtype_note), "" if nothing
     engine: str = "local"
     engine_report: object = None  # ray: a RayReport (per worker, where the time went); local: None
 
@@ -73,6 +75,7 @@ class EmbedSummary:
             f"  detector {self.detector_key}",
             f"  clip     {self.clip_key}",
             f"  dtype    {self.dtype}; engine {self.engine}",
+            *([f"           {self.dtype_note}"] if self.dtype_note else []),
             *self.engine_lines,
         ]
         if self.is_tiny_random:
@@ -127,7 +130,8 @@ def run_embed(warehouse: Warehouse, config: EmbedConfig, builder=build_models, p
         config.dataset, run.camera, run.frames, detector_key, clip_key, detector.is_tiny_random or clip.is_tiny_random,
         run.count_selected, plan.num_rows, counts, time.perf_counter() - started,
         boxes_per_frame=run.boxes_per_frame, all_patches=config.all_patches, extended=dict(extended), run_id=run.run_id,
-        dtype=str(dtype), engine=config.engine, engine_report=engine_report,
+        dtype=str(dtype), dtype_note=dtype_note(dtype.dtype, config.device), engine=config.engine,
+        engine_report=engine_report,
     )
 
 

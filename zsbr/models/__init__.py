@@ -19,13 +19,16 @@ Public API (the retrieval side calls the text functions; embed calls the image o
         .model_key
         .embed_texts(texts)             [n, D] float32, L2-normalised (CLIP text_embeds)
         .embed_images(pil_images)       [n, D] float32, L2-normalised (CLIP image_embeds)
-    choose_dtype(dtype, device)         "auto" -> the dtype to run in, and why (DtypeChoice)
+    choose_dtype(dtype, device)         "auto" -> the dtype to run in, and why (DtypeChoice): fp32 on
+                                        every CPU, bf16 (fp16) on a GPU
+    dtype_note(dtype, device)           one line on a cache made in that dtype (embed's summary)
     register(con, *models)              upsert their rows into the `models` table
     write_tiny_models(out)              tiny random CLIP / OWL-ViT / OWLv2 for offline use
 
 dtype is "fp32", "bf16" or "fp16" (GPUs only), device "cpu" or "cuda"; jobs take "auto" and
-resolve it once with choose_dtype before any key is made. A hub name that cannot be loaded (no network,
-not in the cache) raises ZsbrError saying how to pass a local directory instead.
+resolve it once with choose_dtype before any key is made (bf16 on a CPU only when asked
+for). A hub name that cannot be loaded (no network, not in the cache) raises ZsbrError saying
+how to pass a local directory instead.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from zsbr.models.detector import Candidates, Detector
 from zsbr.models.identity import (
     DEFAULT_CLIP, DEFAULT_DETECTOR, TINY_MODELS_DIR, ModelRef, detector_family, offline_fallback, resolve_model,
 )
-from zsbr.models.loading import DtypeChoice, choose_dtype
+from zsbr.models.loading import DtypeChoice, choose_dtype, dtype_note
 from zsbr.models.registry import register
 from zsbr.models.tiny import write_tiny_models
 
@@ -50,6 +53,6 @@ def load_clip(model: str | ModelRef, dtype: str = "fp32", device: str = "cpu") -
 
 __all__ = [
     "DEFAULT_CLIP", "DEFAULT_DETECTOR", "TINY_MODELS_DIR", "Candidates", "Clip", "Detector", "DtypeChoice", "ModelRef",
-    "choose_dtype", "detector_family", "load_clip", "load_detector", "offline_fallback", "register", "resolve_model",
-    "write_tiny_models",
+    "choose_dtype", "detector_family", "dtype_note", "load_clip", "load_detector", "offline_fallback", "register",
+    "resolve_model", "write_tiny_models",
 ]

@@ -11,7 +11,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,9 +19,10 @@ from zsbr.models.tiny import TINY_MARKER
 
 DTYPES = ("fp32", "bf16", "fp16")  # fp16: for GPUs without bf16 (embed refuses it on a CPU)
 AUTO = "auto"  # --dtype auto: see choose_dtype
+DTYPE_CHOICES = (AUTO, *DTYPES)  # what --dtype takes (embed's; retrieve's adds "cache")
+REFERENCE_DTYPE = "fp32"  # the paper's figures; what auto gives on every CPU
 DEVICES = ("cpu", "cuda")
 CPU_BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of CPUs that run bf16 fast
-AUTO_DTYPE_ENV_VAR = "ZSBR_AUTO_DTYPE"  # what `auto` resolves to, whatever the hardware
 _WEIGHT_PATTERNS = ("*.safetensors", "pytorch_model*.bin")
 _HUB_PATTERNS = ["*.json", "*.txt", *_WEIGHT_PATTERNS]
 
@@ -59,7 +59,7 @@ def model_type(directory: Path, name: str, expected: tuple[str, ...]) -> str:
 def check_dtype_device(dtype: str, device: str, auto: bool = False, here: bool = True) -> None:
     """`auto`: accept "auto" (not resolved yet); `here`: a cuda device must be visible in this process
     (not so for a driver whose GPUs are on its Ray workers)."""
-    choices = (AUTO, *DTYPES) if auto else DTYPES
+    choices = DTYPE_CHOICES if auto else DTYPES
     if dtype not in choices:
         raise ZsbrError(f"dtype {dtype!r}: expected one of {choices}")
     if device not in DEVICES:
@@ -83,28 +83,48 @@ class DtypeChoice:
 
 
 def choose_dtype(dtype: str, device: str) -> DtypeChoice:
-    """The dtype to run in: `dtype` as asked, or for "auto" bf16 on a GPU (fp16 on one without
-    bf16) or on a CPU with bf16 instructions (AMX, AVX512-BF16: 2.5-6x faster than fp32 there),
-    fp32 on other CPUs (bf16 ran ~5x slower than fp32 without them). $ZSBR_AUTO_DTYPE pins what
-    auto resolves to (the tests pin fp32, so their rows do not depend on the host).
+    """The dtype to run in: `dtype` as asked, or for "auto" fp32 on every CPU and the GPU's fast
+    dtype on a GPU, bf16 (fp16 on one without bf16).
+
+    On a CPU auto never looks at the hardware: one command builds one cache (the same model keys,
+    the same boxes) on every host, in fp32, the reference the paper's figures come from. bf16 runs
+    2.5-6x faster on CPUs with AMX / AVX512-BF16 (and ~5x slower on others); it is `--dtype bf16`,
+    a cache of its own (the dtype is part of the model key). On a GPU auto may differ by GPU: the
+    keys still say which dtype each row was made in, so rows never mix.
 
     Resolve once, before the model key is computed (the key includes the dtype)."""
     check_dtype_device(dtype, device, auto=True, here=False)
     if dtype != AUTO:
         return DtypeChoice(dtype, "as asked")
-    pinned = os.environ.get(AUTO_DTYPE_ENV_VAR, "")
-    if pinned:
-        if pinned not in DTYPES:
-            raise ZsbrError(f"${AUTO_DTYPE_ENV_VAR}={pinned!r}: expected one of {DTYPES}")
-        return DtypeChoice(pinned, f"auto, pinned by ${AUTO_DTYPE_ENV_VAR}")
     if device == "cuda":
         if _cuda_lacks_bf16():
             return DtypeChoice("fp16", "auto: this GPU has no bf16")
         return DtypeChoice("bf16", "auto: on a GPU")
-    flags = [flag for flag in CPU_BF16_FLAGS if flag in cpu_flags()]
+    return DtypeChoice(REFERENCE_DTYPE, "auto: fp32 on every CPU, the reference")
+
+
+def dtype_note(dtype: str, device: str) -> str:
+    """One line on a cache made in `dtype` (a resolved one) on `device`, or "" where there is
+    nothing to say: that reduced-precision rows are not the fp32 reference, or that on this CPU
+    `--dtype bf16` would be faster (and another cache)."""
+    if dtype != REFERENCE_DTYPE:
+        return (
+            f"{dtype} rows differ from the {REFERENCE_DTYPE} reference (the paper's figures): "
+            "a separate model key, not comparable row for row"
+        )
+    flags = cpu_bf16_flags() if device == "cpu" else []
     if flags:
-        return DtypeChoice("bf16", f"auto: this CPU has {' and '.join(flags)}")
-    return DtypeChoice("fp32", f"auto: this CPU has no bf16 instructions ({', '.join(CPU_BF16_FLAGS)})")
+        return (
+            f"this CPU has {' and '.join(flags)}: --dtype bf16 would run faster and builds a different cache "
+            "(a separate model key, not comparable row for row)"
+        )
+    return ""
+
+
+def cpu_bf16_flags() -> list[str]:
+    """Which of CPU_BF16_FLAGS (the instructions that run bf16 fast) this CPU has."""
+    flags = cpu_flags()
+    return [flag for flag in CPU_BF16_FLAGS if flag in flags]
 
 
 def cpu_flags() -> set[str]:

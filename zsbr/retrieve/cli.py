@@ -7,6 +7,8 @@ import argparse
 from zsbr import catalog
 from zsbr.storage import db
 from zsbr.config import config_fields, default_of
+from zsbr.models.loading import DEVICES, DTYPE_CHOICES
+from zsbr.retrieve.models import CACHE_DTYPE
 from zsbr.retrieve.retrieve import RetrieveConfig
 from zsbr.retrieve.tasks import CROPS, NO_DETECTION_RULES
 from zsbr.storage.warehouse import Warehouse
@@ -68,11 +70,11 @@ def _model_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--clip", default=None, help="CLIP name or directory (default: likewise)")
     parser.add_argument(
-        "--dtype", default=default_of(RetrieveConfig, "dtype"), choices=("cache", "auto", "fp32", "bf16", "fp16"),
+        "--dtype", default=default_of(RetrieveConfig, "dtype"), choices=(CACHE_DTYPE, *DTYPE_CHOICES),
         help="the models' dtype; cache (default): the one the dataset's cache was embedded in",
     )
     parser.add_argument(
-        "--device", default=default_of(RetrieveConfig, "device"), choices=("cpu", "cuda"), help="where the text encoders run"
+        "--device", default=default_of(RetrieveConfig, "device"), choices=DEVICES, help="where the text encoders run"
     )
 
 

@@ -16,6 +16,8 @@ from zsbr.errors import ZsbrError
 from zsbr.models import ModelRef, choose_dtype, load_clip, load_detector, resolve_model
 from zsbr.storage.warehouse import Warehouse
 
+CACHE_DTYPE = "cache"  # --dtype cache: the dtype the dataset's cache was made in (cache_dtype)
+
 _CACHED_RUNS = """
 SELECT DISTINCT d.name_or_path, c.name_or_path, r.detector_key, r.clip_key
 FROM embed_runs AS r
@@ -51,8 +53,8 @@ def cached_pairs(con, dataset: str, camera: str | None = None) -> list[CachedPai
 def cache_dtype(con, dataset: str, detector_keys: dict, clip_keys: dict, device: str = "cpu") -> str:
     """The dtype the dataset's cache holds for two models, given their {dtype: model_key}
     (ModelRef.keys): the one dtype with both boxes and CLIP rows cached; where several are, the
-    one `--dtype auto` picks here, else an error naming them; where none is, auto's choice
-    (retrieve then says what the cache lacks)."""
+    one `--dtype auto` picks on `device` (fp32 on a CPU, whatever its instructions), else an error
+    naming them; where none is, auto's choice (retrieve then says what the cache lacks)."""
     cached = [dtype for dtype in detector_keys if is_cached(con, dataset, detector_keys[dtype], clip_keys[dtype])]
     if len(cached) == 1:
         return cached[0]
@@ -93,7 +95,7 @@ def retrieval_models(warehouse: Warehouse, task, config):
         detector_name, clip_name = choose_pair(pairs, task, config.dataset, detector, clip)
         detector = detector or _resolved(detector_name, "detector")
         clip = clip or _resolved(clip_name, "clip")
-    if config.dtype == "cache":
+    if config.dtype == CACHE_DTYPE:
         with db.read(warehouse) as con:
             dtype = cache_dtype(con, config.dataset, detector.keys(), clip.keys(), config.device)
     else:
