@@ -1,78 +1,68 @@
 -- task_frame_scores: one row per (task, detector_key, clip_key, dataset, episode_id, step_index, camera).
--- CLIP's verdict on a frame: the image embedding it scores (the chosen box's crop, or the whole
--- frame for crop = 'whole' and for undetected frames under no_detection_rule = 'whole_image')
--- against the task's success and failure prompt embeddings; margin = sim_success - sim_failure.
+-- A task's verdict on each cached frame, as of its last scoring (`zsbr retrieve` scores the task
+-- over the dataset first: zsbr.retrieve.scoring writes frame_scores, the inner products of the
+-- task's prompts with the cached vectors; this view only decides over those scalars).
+-- rank, logit, score: the best candidate box for the detection query; score = sigmoid(logit);
+-- is_detected = score >= the task's threshold. CLIP's margin = sim_success - sim_failure of the
+-- image it scores: the chosen box's crop, or the whole frame for crop = 'whole' and for
+-- undetected frames under no_detection_rule = 'whole_image'.
 -- is_counted: the frame's margin decides (it was detected, or the task lets the whole image
 -- stand in); an uncounted frame is a failure whatever its margin (the paper's rule).
 -- is_embed_cached is false where the embedding needed is not in the cache: its margin is NULL.
 -- is_in_window: the frame is one of the task's last_n latest cached frames (all where last_n is
--- NULL), whose margins its score aggregation combines.
--- Rows exist for every detector x CLIP key pair the task has prompt embeddings for; a pair whose
--- crops were never cached together shows is_crop_cached = false. Filter on both keys.
+-- NULL), whose margins its score aggregation combines; recency = 0 for the latest.
+-- computed_at: when the scores were computed (a later embed or fill shows after the next scoring).
 CREATE OR REPLACE VIEW task_frame_scores AS
-WITH detections AS (
-    SELECT * FROM task_frame_detections
-),
-
-clip_keys AS (
-    SELECT task, clip_key FROM task_clip_prompts
-),
-
-frames_to_score AS (
+WITH scored AS (
     SELECT
-        detections.*,
-        clip_keys.clip_key,
-        task_settings.crop = 'whole' OR detections.is_detected
+        frame_scores.*,
+        frame_keys.episode_id,
+        frame_keys.step_index,
+        1.0 / (1.0 + exp(-frame_scores.logit)) AS score
+    FROM frame_scores
+    JOIN frame_keys ON frame_keys.frame_id = frame_scores.frame_id
+),
+
+decided AS (
+    SELECT
+        scored.*,
+        task_settings.last_n,
+        scored.score >= task_settings.threshold AS is_detected,
+        task_settings.crop = 'whole' OR scored.score >= task_settings.threshold
             OR task_settings.no_detection_rule = 'whole_image' AS is_counted,
         task_settings.crop = 'whole'
-            OR (NOT detections.is_detected AND task_settings.no_detection_rule = 'whole_image') AS is_whole_image,
-        task_settings.last_n IS NULL OR detections.recency < task_settings.last_n AS is_in_window
-    FROM detections
-    JOIN clip_keys USING (task)
+            OR (NOT scored.score >= task_settings.threshold AND task_settings.no_detection_rule = 'whole_image')
+            AS is_whole_image,
+        row_number() OVER (
+            PARTITION BY scored.task, scored.detector_key, scored.clip_key, scored.dataset, scored.episode_id,
+                scored.camera
+            ORDER BY scored.step_index DESC
+        ) - 1 AS recency
+    FROM scored
     JOIN task_settings USING (task)
-),
-
--- Only the frames that score the whole image look up frame_embeds.
-whole_frames AS (
-    SELECT task, detector_key, clip_key, dataset, episode_id, step_index, camera, frame_embeds.image_embed
-    FROM frames_to_score
-    JOIN frame_embeds USING (dataset, episode_id, step_index, camera, clip_key)
-    WHERE frames_to_score.is_whole_image
-),
-
-embeds AS (
-    SELECT
-        frames_to_score.*,
-        crops.image_embed IS NOT NULL AS is_crop_cached,
-        CASE WHEN frames_to_score.is_whole_image THEN whole_frames.image_embed ELSE crops.image_embed END
-            AS image_embed
-    FROM frames_to_score
-    LEFT JOIN crops USING (dataset, episode_id, step_index, camera, detector_key, rank, clip_key)
-    LEFT JOIN whole_frames USING (task, detector_key, clip_key, dataset, episode_id, step_index, camera)
 )
 
 SELECT
-    embeds.task,
-    embeds.detector_key,
-    embeds.clip_key,
-    embeds.dataset,
-    embeds.episode_id,
-    embeds.step_index,
-    embeds.camera,
-    embeds.rank,
-    embeds.logit,
-    embeds.score,
-    embeds.is_detected,
-    embeds.is_counted,
-    embeds.is_whole_image,
-    embeds.is_crop_cached,
-    embeds.image_embed IS NOT NULL AS is_embed_cached,
-    embeds.is_in_window,
-    embeds.recency,
-    list_inner_product(embeds.image_embed, task_clip_prompts.success_embed) AS sim_success,
-    list_inner_product(embeds.image_embed, task_clip_prompts.failure_embed) AS sim_failure,
-    list_inner_product(embeds.image_embed, task_clip_prompts.margin_embed) AS margin
-FROM embeds
--- A cross product filtered by is_same_key, not a join on the keys (why: is_same_key.sql).
-CROSS JOIN task_clip_prompts
-WHERE is_same_key(task_clip_prompts.task, embeds.task) AND is_same_key(task_clip_prompts.clip_key, embeds.clip_key);
+    task,
+    detector_key,
+    clip_key,
+    dataset,
+    episode_id,
+    step_index,
+    camera,
+    rank,
+    logit,
+    score,
+    is_detected,
+    count_candidates,
+    is_counted,
+    is_whole_image,
+    crop_margin IS NOT NULL AS is_crop_cached,
+    (CASE WHEN is_whole_image THEN frame_margin ELSE crop_margin END) IS NOT NULL AS is_embed_cached,
+    last_n IS NULL OR recency < last_n AS is_in_window,
+    recency,
+    CASE WHEN is_whole_image THEN frame_sim_success ELSE crop_sim_success END AS sim_success,
+    CASE WHEN is_whole_image THEN frame_sim_failure ELSE crop_sim_failure END AS sim_failure,
+    CASE WHEN is_whole_image THEN frame_margin ELSE crop_margin END AS margin,
+    computed_at
+FROM decided;

@@ -3,11 +3,41 @@
 from __future__ import annotations
 
 import io
+import re
 
 import numpy as np
+import pyarrow as pa
 from PIL import Image
 
-from zsbr.storage import db
+from zsbr.storage import db, vectors
+
+
+def cache_rows(warehouse, sql, table="boxes") -> dict:
+    """A query over cache table `table` (it must select vector_id and the model column) as a
+    dict of columns (numpy where numeric), with the rows' cached vectors under "vectors"."""
+    with db.read(warehouse) as con:
+        result = con.sql(sql).to_arrow_table()
+        columns = {
+            name: result[name].to_pylist() if pa.types.is_list(result.schema.field(name).type)
+            else result[name].to_numpy(zero_copy_only=False)
+            for name in result.column_names
+        }
+        columns["vectors"] = vectors.of_rows(con, table, result)
+    return columns
+
+
+def cached(warehouse, sql) -> list[tuple]:
+    """Rows of a query over one cache table as they compare across warehouses: the vector in
+    place of vector_id, without frame_id (both are positions in one warehouse only)."""
+    with db.read(warehouse) as con:
+        result = con.sql(sql).to_arrow_table()
+        table = re.search(r"\bFROM\s+(boxes|crops|frame_embeds)\b", sql, re.IGNORECASE).group(1)
+        embeds = vectors.of_rows(con, table, result) if "vector_id" in result.column_names else None
+    names = [n for n in result.column_names if n != "frame_id"]
+    out = []
+    for i, row in enumerate(zip(*(result[n].to_pylist() for n in names))):
+        out.append(tuple(embeds[i].tolist() if n == "vector_id" else v for n, v in zip(names, row)))
+    return out
 
 
 def rows(warehouse, sql, params=None) -> list[tuple]:

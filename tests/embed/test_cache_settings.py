@@ -7,20 +7,18 @@ refused before anything is loaded or written; every run's settings land in embed
 
 from __future__ import annotations
 
-import json
 import shlex
 
 import numpy as np
 import pytest
 
-from tests.embed.helpers import assert_rows_close, frame_image, rows
+from tests.embed.helpers import assert_rows_close, cached, frame_image, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
 from zsbr import __version__, catalog
 from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.embed import run_embed
 from zsbr.embed.config import detector_num_patches
-from zsbr.embed.runs import import_legacy_runs
 from zsbr.errors import ZsbrError
 from zsbr.models import load_detector
 
@@ -83,7 +81,7 @@ def test_a_larger_top_k_computes_exactly_the_missing_ranks(ingested, tiny_config
 
     expected = fresh(top_k=32)
     for query in CACHE.values():
-        assert_rows_close(rows(ingested, query), rows(expected, query))
+        assert_rows_close(cached(ingested, query), cached(expected, query))
     # Ranks are stable: the top 16 are the first 16 of the top 32 (same patch per rank).
     assert first == rows(expected, "SELECT episode_id, rank, patch_index FROM boxes WHERE rank < 16 ORDER BY ALL")
 
@@ -101,7 +99,7 @@ def test_all_patches_after_a_default_run_adds_the_remaining_patches(ingested, ti
         assert sorted(patches) == list(range(PATCHES))
     expected = fresh(all_patches=True)
     for query in CACHE.values():
-        assert_rows_close(rows(ingested, query), rows(expected, query))
+        assert_rows_close(cached(ingested, query), cached(expected, query))
     assert run_embed(ingested, tiny_config(), progress=False).count_planned == 0  # 36 cached >= 32 wanted
 
 
@@ -111,7 +109,7 @@ def test_a_larger_top_k_and_k_crop_crop_the_cached_and_the_new_boxes(ingested, t
     assert more.counts == {"boxes": NUM_FRAMES * 4, "crops": NUM_FRAMES * 4, "frame_embeds": 0}
     expected = fresh(top_k=8, k_crop=6)
     for query in CACHE.values():
-        assert_rows_close(rows(ingested, query), rows(expected, query))
+        assert_rows_close(cached(ingested, query), cached(expected, query))
 
 
 def test_a_top_k_above_the_patch_count_is_a_no_op_when_rerun(ingested, tiny_config, counter):
@@ -169,7 +167,7 @@ def test_an_unrecorded_ranking_is_checked_frame_by_frame(ingested, tiny_config, 
         con.execute("DELETE FROM embed_runs")
     more = run_embed(ingested, tiny_config(all_patches=True, k_crop=1), progress=False)  # the prompts they came from
     assert more.extended == {k: NUM_FRAMES}
-    assert_rows_close(rows(ingested, CACHE["boxes"]), rows(fresh(all_patches=True, k_crop=1), CACHE["boxes"]))
+    assert_rows_close(cached(ingested, CACHE["boxes"]), cached(fresh(all_patches=True, k_crop=1), CACHE["boxes"]))
 
 
 def _top_k_where_rankings_disagree(warehouse, detector_path, prompts, other) -> int:
@@ -221,29 +219,3 @@ def test_each_run_is_recorded_and_models_list_shows_the_settings(ingested, tiny_
     listing = capsys.readouterr().out
     assert "embed settings" in listing and "objectness" in listing
     assert f"prompts:{_hash(prompts)} ({len(prompts)} prompts)" in listing
-
-
-def test_legacy_run_logs_are_imported(warehouse, tiny_config):
-    log = warehouse.table_dir("embed") / "demo" / "runs.jsonl"
-    log.parent.mkdir(parents=True)
-    config = dict(dataset="demo", detector="google/owlvit-base-patch32", clip="openai/clip-vit-base-patch32",
-                  frames="last", camera=None, dtype="fp32", device="cpu", top_k=32, k_crop=8, all_patches=False,
-                  batch_size=8)
-    summary = dict(dataset="demo", camera="agentview", frames="last", detector_key="owlvit:owlvit-base-patch32:abc:fp32",
-                   clip_key="clip:clip-vit-base-patch32:def:fp32", is_tiny_random=False, count_selected=25,
-                   count_planned=25, counts={"boxes": 800, "crops": 200, "frame_embeds": 25}, seconds=12.5)
-    v2 = dict(summary, detector_key="owlv2:owlv2-base-patch16:123:bf16", count_planned=0, counts={})
-    log.write_text("\n".join([json.dumps(dict(config=config, summary=summary)), "not json",
-                              json.dumps(dict(config=dict(config, all_patches=True), summary=v2))]) + "\n")
-    with db.write(warehouse) as con:
-        assert import_legacy_runs(con, warehouse) == 2
-        assert import_legacy_runs(con, warehouse) == 0  # ids come from the file and line
-    assert rows(
-        warehouse,
-        "SELECT detector_key, top_k, all_patches, ranking, status, count_planned, boxes_written, started_at "
-        "FROM embed_runs ORDER BY detector_key",
-    ) == [
-        ("owlv2:owlv2-base-patch16:123:bf16", 32, True, "objectness", "done", 0, None, None),
-        ("owlvit:owlvit-base-patch32:abc:fp32", 32, False, None, "done", 25, 800, None),
-    ]
-    assert all(r[0].startswith("legacy-") for r in rows(warehouse, "SELECT run_id FROM embed_runs"))

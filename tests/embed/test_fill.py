@@ -5,7 +5,7 @@ from __future__ import annotations
 import pyarrow as pa
 import pytest
 
-from tests.embed.helpers import assert_rows_close, rows
+from tests.embed.helpers import assert_rows_close, cached, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
 from zsbr.storage import db
 from zsbr.cli import main
@@ -13,6 +13,7 @@ from zsbr.embed import fill_missing_crops, run_embed
 from zsbr.errors import ZsbrError
 from zsbr.models import load_clip, load_detector
 from zsbr.retrieve.prompts import embed_task_prompts
+from zsbr.retrieve.scoring import score_cached
 from zsbr.retrieve.tasks import Task, add_task
 
 CROP_ROWS = "SELECT * FROM crops ORDER BY ALL"
@@ -43,7 +44,7 @@ def test_fill_computes_only_the_missing_crops(ingested, tiny_config, tmp_path, w
     fresh = ingest_robomimic(warehouse_factory("fresh"), tmp_path / "fresh")
     run_embed(fresh, tiny_config(k_crop=8), progress=False)
     query = "SELECT * FROM crops WHERE rank < 2 OR (episode_id, rank) IN (('demo_0', 4), ('demo_0', 6), ('demo_2', 3)) ORDER BY ALL"
-    assert_rows_close(rows(ingested, CROP_ROWS), rows(fresh, query))
+    assert_rows_close(cached(ingested, CROP_ROWS), cached(fresh, query))
 
 
 def test_fill_refuses_requests_it_cannot_serve(ingested, tiny_config):
@@ -69,6 +70,7 @@ def test_cli_fills_what_task_missing_crops_reports(ingested, tiny_models, capsys
         con.execute("DELETE FROM crops WHERE episode_id <> 'demo_0'")
         add_task(con, task)
         embed_task_prompts(con, task, load_detector(tiny_models["owlvit"]), load_clip(tiny_models["clip"]))
+        score_cached(con, "t")
         missing = con.sql("SELECT episode_id, rank FROM task_missing_crops WHERE task = 't' ORDER BY ALL").fetchall()
     finally:
         con.close()

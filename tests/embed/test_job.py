@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.embed.helpers import assert_rows_close, frame_image, rows
+from tests.embed.helpers import assert_rows_close, cached, cache_rows, frame_image, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
 from zsbr import catalog
 from zsbr.embed import run_embed
@@ -41,38 +41,32 @@ def test_cached_rows_reproduce_the_models(ingested, tiny_config, tiny_models):
     image = frame_image(ingested, "demo_1", LENGTHS[1] - 1)
     prompt = ["a wooden square nut on a rod"]
     query = detector.embed_queries(prompt)[0]
-    cached = rows(
-        ingested,
-        """SELECT patch_index, (list_inner_product(class_embed, ?::FLOAT[]) + logit_shift) * logit_scale
-           FROM boxes WHERE episode_id = 'demo_1' ORDER BY rank""",
-        [query.tolist()],
-    )
+    boxes = cache_rows(ingested, "SELECT * FROM boxes WHERE episode_id = 'demo_1' ORDER BY rank")
+    logits = (boxes["vectors"] @ query + boxes["logit_shift"]) * boxes["logit_scale"]
     text = detector.text_inputs(prompt)
     expected = detector.model(**text, pixel_values=detector.pixel_values([image])).logits[0, :, 0].detach().numpy()
-    patches, logits = zip(*cached)
-    np.testing.assert_allclose(logits, expected[list(patches)], atol=1e-5 * np.abs(expected).max())
+    np.testing.assert_allclose(logits, expected[boxes["patch_index"]], atol=1e-5 * np.abs(expected).max())
 
-    for rank, crop_xyxy, embed in rows(
-        ingested, "SELECT rank, crop_xyxy, image_embed FROM crops WHERE episode_id = 'demo_1' ORDER BY rank"
-    ):
+    crops = cache_rows(ingested, "SELECT * FROM crops WHERE episode_id = 'demo_1' ORDER BY rank", "crops")
+    assert len(crops["rank"])
+    for crop_xyxy, embed in zip(crops["crop_xyxy"], crops["vectors"]):
         direct = clip.embed_images([image.crop(tuple(crop_xyxy))])[0]
         np.testing.assert_allclose(embed, direct, atol=1e-5)
-    (whole,), = rows(ingested, "SELECT image_embed FROM frame_embeds WHERE episode_id = 'demo_1'")
-    np.testing.assert_allclose(whole, clip.embed_images([image])[0], atol=1e-5)
+    whole = cache_rows(ingested, "SELECT * FROM frame_embeds WHERE episode_id = 'demo_1'", "frame_embeds")["vectors"]
+    assert len(whole) == 1
+    np.testing.assert_allclose(whole[0], clip.embed_images([image])[0], atol=1e-5)
 
 
 def test_owlvit_ranks_by_the_best_catalog_logit(ingested, tiny_config, tiny_models):
     run_embed(ingested, tiny_config(top_k=36), progress=False)
     detector = load_detector(tiny_models["owlvit"])
     queries = detector.embed_queries(catalog.detection_prompts_for_ranking())
-    best = rows(
-        ingested,
-        """SELECT list(list_max([(list_inner_product(class_embed, q::FLOAT[]) + logit_shift) * logit_scale
-                                 FOR q IN ?::FLOAT[][]]) ORDER BY rank)
-           FROM boxes GROUP BY episode_id""",
-        [queries.tolist()],
-    )
-    for (scores,) in best:
+    boxes = cache_rows(ingested, "SELECT * FROM boxes ORDER BY episode_id, rank")
+    best = ((boxes["vectors"] @ queries.T + boxes["logit_shift"][:, None]) * boxes["logit_scale"][:, None]).max(axis=1)
+    episodes = np.asarray(boxes["episode_id"])
+    assert len(set(episodes)) > 1
+    for episode in set(episodes):
+        scores = list(best[episodes == episode])
         assert scores == sorted(scores, reverse=True)
 
 
@@ -97,7 +91,7 @@ def test_more_crops_or_another_clip_reuse_the_cached_boxes(ingested, tiny_config
     fresh = ingest_robomimic(warehouse_factory("fresh"), tmp_path / "fresh")
     run_embed(fresh, tiny_config(k_crop=5), progress=False)
     query = "SELECT * FROM crops WHERE clip_key LIKE '%fp32' ORDER BY ALL"
-    assert_rows_close(rows(ingested, query), rows(fresh, query))
+    assert_rows_close(cached(ingested, query), cached(fresh, query))
 
 
 def test_the_default_is_fp32_on_every_cpu_and_the_summary_says_which_dtype(ingested, tiny_config, monkeypatch):

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.embed.helpers import assert_rows_close, rows
+from tests.embed.helpers import assert_rows_close, cached, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
 from zsbr.embed import run_embed
 from zsbr.embed.job import build_models
@@ -20,7 +20,7 @@ STRIDE_2 = sum(len({*range(0, n, 2), n - 1}) for n in LENGTHS)  # 16 frames
 
 def assert_same_cache(got, expected) -> None:
     for query in CACHE.values():
-        assert_rows_close(rows(got, query), rows(expected, query))
+        assert_rows_close(cached(got, query), cached(expected, query))
 
 
 def ray_config(tiny_config, **overrides):

@@ -8,7 +8,7 @@ import subprocess
 
 import pytest
 
-from tests.embed.helpers import assert_rows_close, rows
+from tests.embed.helpers import assert_rows_close, cached, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
 from tests.processes import wait_for_progress, zsbr_command
 from zsbr.embed import run_embed
@@ -44,5 +44,5 @@ def test_kill_9_then_rerun_loses_and_duplicates_nothing(ingested, tiny_models, t
     clean = ingest_robomimic(warehouse_factory("clean"), tmp_path / "clean")
     run_embed(clean, tiny_config(frames="stride:2", batch_size=1), progress=False)
     for table, query in CACHE.items():
-        assert_rows_close(rows(ingested, query), rows(clean, query))
+        assert_rows_close(cached(ingested, query), cached(clean, query))
     assert rows(ingested, "SELECT count(*) FROM boxes")[0][0] == total * 32

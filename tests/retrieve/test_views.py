@@ -13,7 +13,9 @@ from zsbr.errors import ZsbrError
 from zsbr.models import load_clip, load_detector
 from zsbr.retrieve.prompts import embed_task_prompts
 from zsbr.retrieve.retrieve import RetrieveConfig, retrieve
+from zsbr.retrieve.scoring import score_cached
 from zsbr.retrieve.tasks import Task, add_task
+from zsbr.storage import vectors
 
 
 def make_task(con, tiny, tiny_models, name, family="owlvit", prompts=("wooden peg", "nut on peg", "bare peg"), **rules):
@@ -21,6 +23,7 @@ def make_task(con, tiny, tiny_models, name, family="owlvit", prompts=("wooden pe
                 rules.pop("threshold", 0.1), **rules)
     add_task(con, task)
     embed_task_prompts(con, task, tiny[family], tiny["clip"])
+    score_cached(con, name)
     return task
 
 
@@ -67,12 +70,9 @@ def test_crop_whole_ablation_scores_the_whole_frame_whatever_the_detection(con, 
     task = make_task(con, tiny, tiny_models, "whole", crop="whole", threshold=1.0)
     clip_key = tiny["clip"].model_key
     direction = prompt_vector(con, clip_key, task.success_prompts[0]) - prompt_vector(con, clip_key, task.failure_prompts[0])
-    whole = {
-        e: np.float64(v) @ direction
-        for e, v in con.execute(
-            "SELECT episode_id, image_embed FROM frame_embeds WHERE dataset = 'demo' AND clip_key = $k", {"k": clip_key}
-        ).fetchall()
-    }
+    cached = con.sql("SELECT episode_id, clip_key, vector_id FROM frame_embeds WHERE dataset = 'demo' AND clip_key = $k",
+                     params={"k": clip_key}).to_arrow_table()
+    whole = dict(zip(cached["episode_id"].to_pylist(), np.float64(vectors.of_rows(con, "frame_embeds", cached)) @ direction))
     scores = rows(con, "SELECT * FROM task_episode_scores WHERE task = 'whole' AND dataset = 'demo' AND detector_key = $d",
                   d=tiny["owlvit"].model_key)
     assert len(scores) == 8 and {r["detected"] for r in scores} == {True, False}
@@ -87,12 +87,17 @@ def test_whole_image_rule_scores_undetected_frames_on_the_whole_frame(con, tiny,
     direction = prompt_vector(con, clip_key, task.success_prompts[0]) - prompt_vector(con, clip_key, task.failure_prompts[0])
     frames = rows(
         con,
-        "SELECT s.*, c.image_embed AS crop_embed, f.image_embed AS whole_embed FROM task_frame_scores s "
+        "SELECT s.*, c.vector_id AS crop_vector_id, f.vector_id AS whole_vector_id FROM task_frame_scores s "
         "LEFT JOIN crops c USING (dataset, episode_id, step_index, camera, detector_key, rank, clip_key) "
         "JOIN frame_embeds f USING (dataset, episode_id, step_index, camera, clip_key) "
         "WHERE s.task = 'fallback' AND s.dataset = 'demo' AND s.detector_key = $d",
         d=tiny["owlvit"].model_key,
     )
+    for frame in frames:
+        for kind, table in (("crop", "crops"), ("whole", "frame_embeds")):
+            vector_id = frame[f"{kind}_vector_id"]
+            frame[f"{kind}_embed"] = None if vector_id is None else vectors.of_rows(
+                con, table, [{"vector_id": vector_id, "clip_key": clip_key}])[0]
     assert {f["is_detected"] for f in frames} == {True, False}
     for frame in frames:
         assert frame["is_counted"] and frame["is_whole_image"] == (not frame["is_detected"])
@@ -130,6 +135,7 @@ def test_missing_crops_are_reported_filled_and_never_guessed(con, cached_warehou
     assert coverage["count_episodes_uncached"] == 0 and coverage["count_episodes_final_step_uncached"] == 0
 
     fill_missing_crops(cached_warehouse, missing, clips={clip.model_key: clip}, progress=False)
+    score_cached(con, task.name)  # the views show the task as last scored
     assert con.execute("SELECT count(*) FROM task_missing_crops WHERE task = $t", {"t": task.name}).fetchall()[0][0] == 0
     full = retrieve(con, task, RetrieveConfig(task.name, "demo"), detector, clip)
     assert full.count_episodes == 8 and full.count_skipped == 0

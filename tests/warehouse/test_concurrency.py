@@ -12,7 +12,7 @@ import time
 import duckdb
 import pytest
 
-from tests.embed.helpers import assert_rows_close, rows
+from tests.embed.helpers import assert_rows_close, cached, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
 from tests.processes import run_zsbr, wait_for_progress, zsbr_command
 from tests.warehouse.conftest import BIG_COUNTS
@@ -52,12 +52,12 @@ def undisturbed_cache(tmp_path, tiny_config, lengths=LENGTHS) -> dict:
     """The cache rows of `demo` embedded alone (frames all, one frame a batch) in a fresh warehouse."""
     clean = ingest_robomimic(Warehouse(tmp_path / "clean"), tmp_path / "clean_src", lengths=lengths)
     run_embed(clean, tiny_config(frames="all", batch_size=1), progress=False)
-    return {table: rows(clean, query) for table, query in CACHE.items()}
+    return {table: cached(clean, query) for table, query in CACHE.items()}
 
 
 def assert_cache_equals(warehouse, expected: dict) -> None:
     for table, query in CACHE.items():
-        assert_rows_close(rows(warehouse, query), expected[table])
+        assert_rows_close(cached(warehouse, query), expected[table])
 
 
 @pytest.mark.slow
@@ -151,7 +151,7 @@ def test_retrieve_while_another_dataset_embeds(ingested, tiny_models, tiny_confi
     assert embed.poll() is None, "the embed finished before the retrieval ran beside it"
     finish(embed)
     query = "SELECT episode_id, margin, detected, retrieved, detector_key, clip_key FROM retrievals ORDER BY ALL"
-    assert_rows_close(rows(ingested, query), rows(Warehouse(alone), query))
+    assert_rows_close(cached(ingested, query), cached(Warehouse(alone), query))
     assert rows(ingested, "SELECT count(*) FROM frame_embeds WHERE dataset = 'other'")[0][0] == sum(lengths)
 
 

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from zsbr.config import config_fields, default_of
+from zsbr.storage.vectors import DTYPES as VECTOR_DTYPES
 from zsbr.embed.config import ENGINES, EmbedConfig
 from zsbr.errors import ZsbrError
-from zsbr.storage.warehouse import Warehouse
 from zsbr.models.loading import DEVICES, DTYPE_CHOICES
+from zsbr.storage.warehouse import Warehouse
 
 
 def _default(name: str):
@@ -35,6 +36,11 @@ def register(subparsers, common) -> None:
         "--k-crop", type=int, default=_default("k_crop"), help=f"best boxes whose crops are embedded (default {_default('k_crop')})"
     )
     parser.add_argument("--all-patches", action="store_true", help="cache every patch as a candidate box")
+    parser.add_argument(
+        "--vector-dtype", choices=sorted(VECTOR_DTYPES), default=None,
+        help="how the cached vectors are stored: fp32 (default for a new cache) | fp16 (half the bytes; "
+        "a model's vectors keep the storage they started with)",
+    )
     parser.add_argument(
         "--batch-size", type=int, default=None, help="frames per batch and per commit (default 8 on a CPU, 64 on a GPU)"
     )

@@ -10,6 +10,7 @@ from pathlib import Path
 from zsbr.errors import ZsbrError
 from zsbr.frames import FrameSelection
 from zsbr.models.identity import DEFAULT_CLIP, DEFAULT_DETECTOR
+from zsbr.storage.vectors import check_dtype as check_vector_dtype
 from zsbr.models.loading import check_dtype_device
 from zsbr.storage.warehouse import check_identifier
 
@@ -29,6 +30,7 @@ class EmbedConfig:
     top_k: int = 32  # candidate boxes cached per frame
     k_crop: int = 8  # of those, the best ones whose crops CLIP embeds
     all_patches: bool = False  # cache every patch as a candidate (exact arbitrary queries; big)
+    vector_dtype: str | None = None  # fp32 | fp16: how cached vectors are stored; None: as already stored, else fp32
     batch_size: int | None = None  # frames per model batch and per commit; None: DEFAULT_BATCH_SIZE of the device
     engine: str = "local"  # local: this process | ray: a Ray Data actor pool (zsbr.embed.ray_engine)
     address: str | None = None  # ray: the cluster to join (ray://head:10001, auto); None: start a local one
@@ -48,6 +50,8 @@ class EmbedConfig:
         for name in ("top_k", "batch_size"):
             if getattr(self, name) < 1:
                 raise ZsbrError(f"embed {name} = {getattr(self, name)}: must be at least 1")
+        if self.vector_dtype is not None:
+            check_vector_dtype(self.vector_dtype)
         if self.k_crop < 0:
             raise ZsbrError(f"embed k_crop = {self.k_crop}: must be at least 0")
         if not self.all_patches and self.k_crop > self.top_k:

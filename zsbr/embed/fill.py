@@ -19,6 +19,7 @@ from zsbr.embed.reader import FRAME_KEY, plan_crops
 from zsbr.embed.runner import drive
 from zsbr.errors import ZsbrError
 from zsbr.models import load_clip
+from zsbr.retrieve.scoring import score_cached
 from zsbr.storage.warehouse import check_identifier
 
 REQUEST_COLUMNS = (*FRAME_KEY, "detector_key", "rank", "clip_key")
@@ -63,9 +64,14 @@ def fill_task_crops(warehouse, task: str, dataset: str | None = None, device: st
     if dataset:
         query += " AND dataset = $dataset"
         params["dataset"] = dataset
-    with db.read(warehouse) as con:
+    with db.write(warehouse) as con:  # the task's scores as of now: which boxes it chooses
+        score_cached(con, task, dataset)
         requests = con.sql(query, params=params).to_arrow_table()
-    return fill_missing_crops(warehouse, requests, device=device, batch_size=batch_size)
+    summary = fill_missing_crops(warehouse, requests, device=device, batch_size=batch_size)
+    if summary.count_written:
+        with db.write(warehouse) as con:  # and with the crops it now has
+            score_cached(con, task, dataset)
+    return summary
 
 
 def fill_missing_crops(warehouse, requests: pa.Table, clips=None, device="cpu", batch_size: int | None = None,

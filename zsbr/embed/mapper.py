@@ -11,20 +11,19 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-from zsbr.storage import schemas
+from zsbr.storage.cache import CACHE_TABLES, row_schema
 from zsbr.embed.reader import FRAME_KEY, WorkFrame
 from zsbr.embed.runs import drop_command
 from zsbr.errors import ZsbrError
 from zsbr.ingest.episode import float_lists
 
-CACHE_TABLES = ("boxes", "crops", "frame_embeds")
 # How far (relative to the frame's largest score) rounding may reorder candidates between runs.
 RANK_TOLERANCE = {"fp32": 1e-4, "bf16": 5e-2, "fp16": 1e-2}
 
 
 @dataclass
 class EmbedRows:
-    """One batch's new cache rows, each conformed to its table's contract."""
+    """One batch's new cache rows, each conformed to its table's mapper contract (storage.cache.row_schema)."""
 
     boxes: pa.Table
     crops: pa.Table
@@ -45,7 +44,7 @@ def crop_window(box_xyxy, width: int, height: int) -> tuple[int, int, int, int]:
 
 def _table(name: str, keys: list[tuple], columns: dict) -> pa.Table:
     data = {k: [key[i] for key in keys] for i, k in enumerate(FRAME_KEY)}
-    return schemas.load(name).conform(pa.table({**data, **columns}))
+    return row_schema(name).conform(pa.table({**data, **columns}))
 
 
 def _vectors(rows: np.ndarray) -> pa.Array:
@@ -107,7 +106,7 @@ class EmbedMapper:
     def _detect(self, frames: list[WorkFrame]) -> tuple[pa.Table, dict]:
         """Boxes rows of the ranks frames miss, and per frame the new (rank, box) pairs to crop."""
         if not frames:
-            return _table("boxes", [], {c: [] for c in schemas.load("boxes").names if c not in FRAME_KEY}), {}
+            return _table("boxes", [], {c: [] for c in row_schema("boxes").names if c not in FRAME_KEY}), {}
         detector = self.detector
         candidates = detector.candidates(detector.pixel_values([f.image for f in frames]))
         scores = detector.ranking_scores(candidates, self.ranking_prompts)

@@ -215,7 +215,7 @@ def _run(ray, warehouse, plan, config, builder, need_detector, mapper_args, desc
     )
     began = time.perf_counter()
     with tqdm(total=plan.num_rows, unit="frame", desc=desc, disable=not progress) as bar:
-        with CacheWriter(warehouse, on_commit=bar.update) as writer:
+        with CacheWriter(warehouse, on_commit=bar.update, vector_dtype=config.vector_dtype) as writer:
             for out in dataset.iter_batches(batch_size=None, batch_format="pyarrow"):
                 if not report.seconds_first_batch:
                     report.seconds_first_batch = time.perf_counter() - began

@@ -2,8 +2,9 @@
 
 The runner hands over each batch's rows and goes on computing; a committer thread opens the
 warehouse for writing, inserts everything that has queued up in one transaction, and closes it
-again, so readers can open the database between commits. INSERT OR IGNORE on the tables' primary
-keys: cached rows are deterministic for their model key, so a row already there is the same row.
+again, so readers can open the database between commits. Rows already cached are skipped
+(zsbr.storage.cache): cached rows are deterministic for their model key, so a row already there is
+the same row.
 A crash loses at most the batches not yet committed, and a rerun neither duplicates nor loses rows.
 """
 
@@ -15,7 +16,7 @@ import time
 
 import pyarrow as pa
 
-from zsbr.storage import db
+from zsbr.storage import cache, db
 from zsbr.embed.mapper import CACHE_TABLES, EmbedRows
 from zsbr.storage.warehouse import Warehouse
 
@@ -27,10 +28,13 @@ class CacheWriter:
     """Context manager; counts what it committed, per table. Leaving it commits what is queued.
 
     `on_commit(count_frames)` is called (in the committer thread) after each commit.
+    `vector_dtype`: how the vectors are stored (zsbr.storage.vectors; None: as the model's file
+    already stores them, fp32 for a new file).
     """
 
-    def __init__(self, warehouse: Warehouse, on_commit=lambda count_frames: None):
+    def __init__(self, warehouse: Warehouse, on_commit=lambda count_frames: None, vector_dtype: str | None = None):
         self.warehouse = warehouse
+        self.vector_dtype = vector_dtype
         self.on_commit = on_commit
         self.counts = {name: 0 for name in CACHE_TABLES}
         self.count_commits = 0
@@ -81,7 +85,8 @@ class CacheWriter:
         if tables:
             started = time.perf_counter()
             with db.write(self.warehouse) as con, db.transaction(con):
-                inserted = {name: db.insert(con, name, t, "ON CONFLICT DO NOTHING") for name, t in tables.items()}
+                inserted = {name: cache.insert_rows(con, self.warehouse.root, name, t, self.vector_dtype)
+                            for name, t in tables.items()}
             self.seconds_commit += time.perf_counter() - started
             for name, count in inserted.items():
                 self.counts[name] += count

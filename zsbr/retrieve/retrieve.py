@@ -21,6 +21,7 @@ from zsbr.storage.db import insert, transaction
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.models import retrieval_models
 from zsbr.retrieve.prompts import embed_task_prompts
+from zsbr.retrieve.scoring import score_task
 from zsbr.retrieve.tasks import Task, get_task, sync_catalog
 from zsbr.storage.warehouse import Warehouse, check_identifier
 
@@ -67,14 +68,15 @@ class RetrievalSummary:
     count_frames_crop_cached: int
     count_prompts_embedded: int
     tiny_models: list[str] = field(default_factory=list)
-    seconds: dict = field(default_factory=dict)  # prompts (text encoders), sql, write, total
+    seconds: dict = field(default_factory=dict)  # prompts (text encoders), scores (inner products), sql, write, total
 
     def __str__(self) -> str:
         coverage = self.count_frames_crop_cached / self.count_frames if self.count_frames else 0.0
         lines = [
             f"retrieved {self.count_retrieved} of {self.count_episodes} episodes of {self.dataset!r} for task "
             f"{self.task!r} (object detected in {self.count_detected}) in {self.seconds['total']:.2f} s "
-            f"(text encoders {self.seconds['prompts']:.2f} s, SQL {self.seconds['sql']:.2f} s, "
+            f"(text encoders {self.seconds['prompts']:.2f} s, scores {self.seconds['scores']:.2f} s, "
+            f"SQL {self.seconds['sql']:.2f} s, "
             f"write {self.seconds['write']:.2f} s)",
             f"  camera {self.camera}; detector {self.detector_key}; clip {self.clip_key}",
             f"  crop coverage {coverage:.1%} of {self.count_frames} scored frames; "
@@ -188,7 +190,8 @@ def write_retrievals(con, scores: pa.Table, task: Task, dataset: str) -> int:
 
 
 def retrieve(con, task: Task, config: RetrieveConfig, detector, clip) -> RetrievalSummary:
-    """Retrieve `task` over `config.dataset` with loaded models (their text side only runs)."""
+    """Retrieve `task` over `config.dataset` with loaded models (their text side only runs): score
+    it (retrieve.scoring), then decide in SQL (task_episode_scores)."""
     clock = [time.perf_counter()]
 
     def lap() -> float:
@@ -199,6 +202,8 @@ def retrieve(con, task: Task, config: RetrieveConfig, detector, clip) -> Retriev
     camera = cached_camera(con, config.dataset, detector.model_key, clip.model_key, config.camera or task.camera)
     count_embedded = embed_task_prompts(con, task, detector, clip)
     seconds = {"prompts": lap()}
+    score_task(con, task.name, config.dataset, camera, detector.model_key, clip.model_key)
+    seconds["scores"] = lap()
     scores = episode_scores(con, task.name, config.dataset, detector.model_key, clip.model_key, camera)
     seconds["sql"] = lap()
     incomplete = pc.invert(scores["is_complete"])

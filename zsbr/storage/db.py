@@ -20,9 +20,11 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import os
 import random
 import re
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -30,9 +32,11 @@ import duckdb
 import pyarrow as pa
 
 from zsbr import resources
-from zsbr.storage import migrations, schemas
+from zsbr.storage import check, faults, migrations, schemas
 from zsbr.errors import ZsbrError
-from zsbr.storage.warehouse import FORMAT_VERSION, NOTICE_AFTER_S, SOURCE_TABLES, Warehouse, lock_timeout_s
+from zsbr.storage.warehouse import (
+    FORMAT_VERSION, NOTICE_AFTER_S, SOURCE_TABLES, Warehouse, lock_timeout_s, table_files,
+)
 
 SQL_DIR = resources.sql_dir()
 # The files of sql/ in load order, each after the objects it reads; the layers run sources ->
@@ -42,9 +46,8 @@ SQL_FILES = (
     "sources/task_settings.sql",
     "cache/task_prompt_embeds.sql",
     "cache/task_clip_prompts.sql",
-    "scores/is_same_key.sql",
-    "scores/task_frame_detections.sql",
     "scores/task_frame_scores.sql",
+    "scores/task_frame_detections.sql",
     "decisions/task_episode_scores.sql",
     "decisions/task_missing_crops.sql",
     "metrics/task_coverage.sql",
@@ -86,6 +89,12 @@ def connect(warehouse: Warehouse, read_only: bool = False) -> duckdb.DuckDBPyCon
     return open_reader(warehouse) if read_only else open_writer(warehouse)
 
 
+def root_of(con: duckdb.DuckDBPyConnection) -> Path | None:
+    """The warehouse root of a connection opened by this module (None: an in-memory one)."""
+    rows = con.execute("SELECT path FROM duckdb_databases() WHERE database_name = current_database()").fetchall()
+    return Path(rows[0][0]).parent if rows and rows[0][0] else None
+
+
 def refresh_views(warehouse: Warehouse) -> None:
     """Bring the stored views up to date (a short write; nothing when they already are)."""
     open_writer(warehouse).close()
@@ -94,7 +103,7 @@ def refresh_views(warehouse: Warehouse) -> None:
 def open_reader(warehouse: Warehouse) -> duckdb.DuckDBPyConnection:
     """Read-only; a warehouse without a database yet reads as an empty one, held in memory."""
     if not warehouse.db_path.exists():
-        con = duckdb.connect()
+        con = _memory()
         create_objects(con, warehouse, temporary=False)
         return con
     con = _open(warehouse.db_path, read_only=True)
@@ -133,27 +142,34 @@ def open_writer(warehouse: Warehouse) -> duckdb.DuckDBPyConnection:
 
 
 def _open(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
-    """duckdb.connect, waiting (with a notice on stderr) while another process holds the file."""
+    """duckdb.connect, waiting (with a notice on stderr) while another process holds the file.
+
+    A damaged file (truncated, overwritten) fails at once with one line saying what to do.
+    """
     timeout = lock_timeout_s()
     started = time.monotonic()
     announced = False
     delay = 0.005
+    faults.opened_database(path)
     while True:
         try:
-            return duckdb.connect(str(path), read_only=read_only)
+            return _configure(duckdb.connect(str(path), read_only=read_only), read_only)
         except duckdb.ConnectionException as exc:
             # This process already holds the file with the other mode (e.g. a test's writer
             # connection left open): a reader may share it; a writer waits for it to close.
             if read_only and "different configuration" in str(exc):
-                return duckdb.connect(str(path))
+                return _configure(duckdb.connect(str(path)), read_only)
             holder = "another connection of this process"
             if "different configuration" not in str(exc):
-                raise ZsbrError(f"cannot open {path}: {exc}") from exc
+                raise ZsbrError(faults.damaged_database(path, exc) or f"cannot open {path}: {exc}") from exc
         except duckdb.IOException as exc:
-            if "lock" not in str(exc).lower():
-                raise ZsbrError(f"cannot open {path}: {exc}") from exc
+            damage = faults.damaged_database(path, exc)
+            if damage or "lock" not in str(exc).lower():
+                raise ZsbrError(damage or f"cannot open {path}: {exc}") from exc
             match = _HOLDER.search(str(exc))
             holder = f"held by PID {match.group(2)} ({Path(match.group(1)).name})" if match else "held by another process"
+        except duckdb.Error as exc:  # "Corrupt database file: computed checksum ..." is a plain duckdb.Error
+            raise ZsbrError(faults.damaged_database(path, exc) or f"cannot open {path}: {exc}") from exc
         waited = time.monotonic() - started
         if waited > timeout:
             raise ZsbrError(
@@ -168,13 +184,42 @@ def _open(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
         delay = min(delay * 2, 0.2)
 
 
+def _memory() -> duckdb.DuckDBPyConnection:
+    """An in-memory connection (it reads, never writes the warehouse)."""
+    return _configure(duckdb.connect(), read_only=True)
+
+
+def _configure(con: duckdb.DuckDBPyConnection, read_only: bool) -> duckdb.DuckDBPyConnection:
+    """Memory: DuckDB's memory_limit is ZSBR_DUCKDB_MEMORY_LIMIT where set (else DuckDB's default,
+    80% of RAM); what does not fit spills to a temporary directory: for a reader, one of its own
+    under the system's (DuckDB's default, beside the database file, would write into the
+    warehouse); a writer keeps DuckDB's zsbr.duckdb.tmp, which only the one writer uses."""
+    try:
+        limit = os.environ.get(faults.MEMORY_LIMIT_ENV_VAR, "").replace("'", "")
+        if limit:
+            try:
+                con.execute(f"SET memory_limit = '{limit}'")
+            except duckdb.Error as exc:
+                raise ZsbrError(
+                    f"{faults.MEMORY_LIMIT_ENV_VAR}={limit!r}: {str(exc).splitlines()[0]} (give a size: 8GB, 500MB)"
+                ) from None
+        if read_only:
+            spill = str(Path(tempfile.gettempdir()) / f"zsbr-duckdb-{os.getpid()}").replace("'", "''")
+            with contextlib.suppress(duckdb.Error):  # already spilling elsewhere: it keeps that directory
+                con.execute(f"SET temp_directory = '{spill}'")
+    except BaseException:
+        con.close()
+        raise
+    return con
+
+
 def _format_version(con) -> int | None:
     """The stored format version; 1 for a warehouse from before versions were stored; None when empty."""
     tables = {r[0] for r in con.execute("SELECT table_name FROM duckdb_tables() WHERE schema_name = 'main'").fetchall()}
     if META_TABLE in tables:
         rows = con.execute(f"SELECT value FROM {META_TABLE} WHERE key = 'format_version'").fetchall()
         return int(rows[0][0]) if rows else None
-    return 1 if tables & set(derived_tables()) else None
+    return 1 if tables & set(migrations.FORMAT_TABLES[1]) else None  # format 1's tables, not today's
 
 
 def _check_version(warehouse: Warehouse, version: int, can_migrate: bool) -> None:
@@ -230,8 +275,9 @@ def ensure_table(con: duckdb.DuckDBPyConnection, table: str, temporary: bool = F
         f'"{name}" {duckdb_type(typ)}{"" if nullable else " NOT NULL"}' for name, typ, nullable in spec.columns
     )
     key = ", ".join(f'"{k}"' for k in spec.key)
+    primary_key = f", PRIMARY KEY ({key})" if spec.key_index else ""
     temp = "TEMP " if temporary else ""
-    con.execute(f'CREATE {temp}TABLE IF NOT EXISTS "{table}" ({columns}, PRIMARY KEY ({key}))')
+    con.execute(f'CREATE {temp}TABLE IF NOT EXISTS "{table}" ({columns}{primary_key})')
 
 
 @contextlib.contextmanager
@@ -266,7 +312,7 @@ def sources(warehouse: Warehouse) -> duckdb.DuckDBPyConnection:
 
     For jobs that stream source rows for a long time: it holds no lock on the database file.
     """
-    con = duckdb.connect()
+    con = _memory()
     for table in SOURCE_TABLES:
         con.execute(f"CREATE VIEW src_{table} AS {_source_view_sql(warehouse, table)}")
     for table in SOURCE_TABLES:
@@ -275,10 +321,21 @@ def sources(warehouse: Warehouse) -> duckdb.DuckDBPyConnection:
 
 
 def _source_view_sql(warehouse: Warehouse, table: str) -> str:
-    """src_<table>: the committed Parquet files of every source, or an empty typed relation."""
-    if any(warehouse.source_dirs()):
+    """src_<table>: the committed Parquet files of every source, or an empty typed relation.
+
+    A partition with a damaged file is left out whole (its other tables too), with a warning on
+    stderr naming the file and the ingest that repairs it: the other sources still answer.
+    """
+    partitions = warehouse.source_dirs()
+    damaged = check.damaged_partitions(partitions)
+    if partitions and not damaged:
         glob = warehouse.source_glob(table).replace("'", "''")
         return f"SELECT * FROM read_parquet('{glob}', union_by_name = true)"
+    check.warn_left_out(warehouse, damaged)
+    files = [str(path).replace("'", "''") for p in partitions if p not in damaged for path in table_files(p, table)]
+    if files:
+        listing = ", ".join(f"'{path}'" for path in files)
+        return f"SELECT * FROM read_parquet([{listing}], union_by_name = true)"
     spec = schemas.load(table)
     columns = ", ".join(f'NULL::{duckdb_type(t)} AS "{n}"' for n, t, _ in spec.columns)
     return f"SELECT {columns} WHERE false"

@@ -49,6 +49,7 @@ class TableSchema:
     columns: tuple[tuple[str, pa.DataType, bool], ...]
     extra_prefixes: tuple[str, ...]
     storage: str  # parquet (ingested sources) | duckdb (derived tables in zsbr.duckdb)
+    key_index: bool = True  # duckdb tables: the key is a PRIMARY KEY (false: unique by the writer, not indexed)
 
     @property
     def names(self) -> list[str]:
@@ -107,4 +108,5 @@ def load(table: str) -> TableSchema:
         columns=tuple((c["name"], arrow_type(c["type"]), bool(c["nullable"])) for c in spec["columns"]),
         extra_prefixes=tuple(spec.get("extra_columns", {}).get("prefixes", [])),
         storage=spec["storage"],
+        key_index=bool(spec.get("key_index", True)),
     )

@@ -4,6 +4,7 @@ Layout (all under one root, default ./warehouse, or --warehouse DIR / ZSBR_WAREH
 
     sources/<dataset>/<source_id>/   one ingested source: episodes/steps/frames Parquet + _SOURCE.json
     zsbr.duckdb                      DuckDB database: derived tables and the views of sql/ (zsbr.storage.db)
+    vectors/<table>/<model>.bin      the cache's vectors, an append-only file per table and model (storage.vectors)
     .staging/<job_id>/               what one live job is writing; <job_id>.lock is held while it lives
     .locks/                          one lock file per partition, held while a job writes it
 
@@ -30,8 +31,9 @@ from pathlib import Path
 from filelock import FileLock, Timeout
 
 from zsbr.errors import ZsbrError
+from zsbr.storage import faults
 
-FORMAT_VERSION = 3  # of the warehouse as a whole (zsbr.storage.db checks it on every open and migrates)
+FORMAT_VERSION = 4  # of the warehouse as a whole (zsbr.storage.db checks it on every open and migrates)
 PARTITION_FORMAT_VERSION = 2  # of a source partition's files (_SOURCE.json records it); 2: tables in parts
 READABLE_PARTITION_VERSIONS = (1, 2)  # 1 has only {table}.parquet, which 2 reads as a table of one part
 DEFAULT_ROOT = "warehouse"
@@ -145,7 +147,8 @@ class Warehouse:
             staging = job_dir / f"{final.name}.{uuid.uuid4().hex}"
             staging.mkdir()
             try:
-                yield staging
+                with faults.writing(staging, final):  # a full disk is told with how far the partition got
+                    yield staging
             except BaseException:
                 shutil.rmtree(staging, ignore_errors=True)
                 raise
@@ -252,7 +255,10 @@ def _restore_and_remove(directory: Path) -> None:
     """Put back each replaced partition a dead job left in `directory`, then delete the rest."""
     for origin in directory.glob("*/origin.json"):
         old = origin.parent / "partition"
-        final = Path(json.loads(origin.read_text())["final"])
+        try:
+            final = Path(json.loads(origin.read_text())["final"])
+        except (ValueError, KeyError):  # the note was cut short (a full disk): the rename never happened
+            continue
         if old.exists() and not final.exists():
             os.rename(old, final)
     shutil.rmtree(directory, ignore_errors=True)

@@ -1,0 +1,166 @@
+"""The embedding cache's vectors: one append-only file per (cache table, model), memory-mapped.
+
+A cache row (boxes, crops, frame_embeds) carries `vector_id`, the row of its vector in the file of
+(its table, its model). The file is raw little-endian rows of `dim` values (fp32, or fp16 where
+the embed asked for compact storage); `vector_files` records, inside the DuckDB transaction that
+commits the rows, how many rows are committed. So:
+
+- a commit appends outside DuckDB, fsyncs, then commits the rows and the new count in one
+  transaction; a commit that fails leaves bytes after the count that belong to no commit, and the
+  next append cuts them off before writing;
+- a reader maps exactly the count its connection's snapshot shows: committed rows never change,
+  so a reader needs no lock and never sees a half-written vector;
+- only appends happen; rows deleted from a cache table leave their vectors unreferenced.
+
+Scoring reads these maps at memory speed (numpy over the page cache), where the same vectors in
+DuckDB list columns stream at a tenth of it (bench/README.md, "The cache at scale").
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from zsbr.errors import ZsbrError
+
+VECTORS_DIR = "vectors"
+DTYPES = {"fp32": np.dtype("<f4"), "fp16": np.dtype("<f2")}
+DEFAULT_DTYPE = "fp32"
+# Which model's key names a cache table's vector file.
+MODEL_COLUMN = {"boxes": "detector_key", "crops": "clip_key", "frame_embeds": "clip_key"}
+VECTOR_COLUMN = {"boxes": "class_embed", "crops": "image_embed", "frame_embeds": "image_embed"}
+_APPEND_LOCK = threading.Lock()  # appends of one process's threads (processes: DuckDB's write lock)
+
+
+def file_name(table: str, model_key: str, dtype: str) -> str:
+    """The file's path under vectors/: the model key is long and holds '/', so it is hashed."""
+    digest = hashlib.sha256(model_key.encode()).hexdigest()[:20]
+    return f"{table}/{digest}-{dtype}.bin"
+
+
+def vectors_dir(root: Path) -> Path:
+    return Path(root) / VECTORS_DIR
+
+
+def check_dtype(dtype: str) -> str:
+    if dtype not in DTYPES:
+        raise ZsbrError(f"vector dtype {dtype!r}: choose one of {sorted(DTYPES)}")
+    return dtype
+
+
+def _file_row(con, table: str, model_key: str):
+    rows = con.execute(
+        "SELECT file, dim, dtype, count_vectors FROM vector_files WHERE table_name = ? AND model_key = ?",
+        [table, model_key],
+    ).fetchall()
+    return rows[0] if rows else None
+
+
+def append(con, root: Path, table: str, model_key: str, vectors: np.ndarray, dtype: str | None = None) -> np.ndarray:
+    """Append `vectors` [N, D] to the file of (table, model_key); returns their vector ids.
+
+    Call inside the write transaction that inserts the rows carrying the ids: the new count is
+    written in it, so the rows and their vectors are committed together or not at all. A file
+    keeps the dtype it was created with (`dtype` None: that one, or DEFAULT_DTYPE for a new file);
+    asking for another is an error (rows would mix storage precisions under one model key).
+    """
+    vectors = np.asarray(vectors)
+    if vectors.ndim != 2:
+        raise ZsbrError(f"{table} vectors: expected a 2-D array, got shape {vectors.shape}")
+    row = _file_row(con, table, model_key)
+    if row is None:
+        dtype = check_dtype(dtype or DEFAULT_DTYPE)
+        name, dim, stored_dtype, count = file_name(table, model_key, dtype), vectors.shape[1], dtype, 0
+        con.execute(
+            "INSERT INTO vector_files VALUES (?, ?, ?, ?, ?, 0)", [table, model_key, name, dim, dtype]
+        )
+    else:
+        name, dim, stored_dtype, count = row
+        if dtype is not None and stored_dtype != dtype:
+            raise ZsbrError(
+                f"the {table} vectors of {model_key} are stored as {stored_dtype}; this run asks for {dtype}: "
+                f"pass --vector-dtype {stored_dtype} (one model's vectors keep one storage precision)"
+            )
+    if vectors.shape[1] != dim:
+        raise ZsbrError(f"{table} vectors of {model_key}: {vectors.shape[1]}-d, the file holds {dim}-d")
+    data = np.ascontiguousarray(vectors, dtype=DTYPES[stored_dtype])
+    path = vectors_dir(root) / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    committed_bytes = count * dim * DTYPES[stored_dtype].itemsize
+    with _APPEND_LOCK:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            os.ftruncate(fd, committed_bytes)  # what a failed commit left after the count
+            os.lseek(fd, committed_bytes, os.SEEK_SET)
+            view = memoryview(data).cast("B")
+            while view:
+                view = view[os.write(fd, view):]
+            os.fsync(fd)
+        except OSError:
+            os.ftruncate(fd, committed_bytes)
+            raise
+        finally:
+            os.close(fd)
+    con.execute(
+        "UPDATE vector_files SET count_vectors = ? WHERE table_name = ? AND model_key = ?",
+        [count + len(data), table, model_key],
+    )
+    return np.arange(count, count + len(data), dtype=np.int64)
+
+
+def open_file(con, root: Path, table: str, model_key: str) -> np.ndarray:
+    """The committed vectors of (table, model_key) as a read-only [count, dim] memory map
+    (an empty [0, 0] array when none are cached)."""
+    row = _file_row(con, table, model_key)
+    if row is None or not row[3] or root is None:
+        return np.zeros((0, row[1] if row else 0), np.float32)
+    name, dim, dtype, count = row
+    path = vectors_dir(root) / name
+    expected = count * dim * DTYPES[dtype].itemsize
+    size = path.stat().st_size if path.is_file() else -1
+    if size < expected:
+        raise ZsbrError(
+            f"vector file {path} holds {max(size, 0)} bytes, fewer than the {expected} its {count} committed "
+            f"{table} vectors need: it is damaged; move {Path(root) / 'zsbr.duckdb'} and {vectors_dir(root)} "
+            "aside and rebuild the cache with `zsbr embed` (the sources are intact)"
+        )
+    return np.memmap(path, dtype=DTYPES[dtype], mode="r", shape=(count, dim))
+
+
+def gather(vectors: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """float32 rows `ids` of a vector map (a slice, no copy of the index, where ids are one run)."""
+    ids = np.asarray(ids, dtype=np.int64)
+    if len(ids) and ids[-1] - ids[0] == len(ids) - 1 and (len(ids) < 2 or bool(np.all(np.diff(ids) == 1))):
+        rows = vectors[ids[0]: ids[-1] + 1]
+    else:
+        rows = vectors[ids]
+    return np.asarray(rows, dtype=np.float32)
+
+
+def read(con, root: Path, table: str, model_key: str, ids) -> np.ndarray:
+    """The vectors `ids` of (table, model_key) as a float32 [len(ids), dim] array."""
+    return gather(open_file(con, root, table, model_key), ids)
+
+
+def of_rows(con, table: str, rows) -> np.ndarray:
+    """The float32 vectors [N, dim] of cache rows of `table`, in their order: `rows` is a pyarrow
+    Table (or a list of dicts) with `vector_id` and the table's model column (MODEL_COLUMN)."""
+    import pyarrow as pa
+
+    if not isinstance(rows, pa.Table):
+        rows = pa.Table.from_pylist(list(rows))
+    from zsbr.storage.db import root_of
+
+    ids = rows["vector_id"].to_numpy()
+    models = rows[MODEL_COLUMN[table]].to_pylist()
+    out = None
+    for model_key in dict.fromkeys(models):
+        at = np.flatnonzero(np.asarray(models, dtype=object) == model_key)
+        found = read(con, root_of(con), table, model_key, ids[at])
+        out = np.zeros((len(ids), found.shape[1]), np.float32) if out is None else out
+        out[at] = found
+    return out if out is not None else np.zeros((0, 0), np.float32)
