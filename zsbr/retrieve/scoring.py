@@ -82,25 +82,26 @@ def task_queries(con, task: str, detector_key: str, clip_key: str) -> tuple[np.n
     return np.asarray(detect[0][0], np.float32), np.asarray(clip[0], np.float32).T
 
 
-def _similarities(vector_map: np.ndarray, ids: np.ndarray, directions: np.ndarray) -> np.ndarray:
+def _similarities(vector_file: vectors.VectorFile, ids: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """[len(ids), 3] similarities of the vectors `ids` (NaN where the id is missing)."""
     out = np.full((len(ids), directions.shape[1]), np.nan, np.float32)
     present = np.flatnonzero(ids >= 0)
+    present = present[np.argsort(ids[present], kind="stable")]  # each batch reads one stretch of the file
     for start in range(0, len(present), BATCH_ROWS):
         at = present[start: start + BATCH_ROWS]
-        out[at] = vectors.gather(vector_map, ids[at]) @ directions
+        out[at] = vector_file.rows(ids[at]) @ directions
     return out
 
 
 def _box_logits(con, root, params: dict, query: np.ndarray) -> pa.Table:
     """(frame_id, rank, logit) of every cached candidate box, streamed in batches."""
-    box_map = vectors.open_file(con, root, "boxes", params["detector_key"])
+    box_file = vectors.open_file(con, root, "boxes", params["detector_key"])
     parts = []
     for batch in con.sql(_BOXES, params=params).to_arrow_reader(BATCH_ROWS):
         ids = batch.column("vector_id").to_numpy()
         shift = batch.column("logit_shift").to_numpy()
         scale = batch.column("logit_scale").to_numpy()
-        logit = (vectors.gather(box_map, ids) @ query + shift) * scale
+        logit = (box_file.rows(ids) @ query + shift) * scale
         parts.append(pa.record_batch([batch.column("frame_id"), batch.column("rank"), pa.array(logit, pa.float32())],
                                      names=["frame_id", "rank", "logit"]))
     schema = pa.schema([("frame_id", pa.int64()), ("rank", pa.int32()), ("logit", pa.float32())])

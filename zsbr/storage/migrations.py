@@ -1,34 +1,398 @@
 """Migrations: each step brings a warehouse from format N to N + 1 (zsbr.storage.db runs them,
 each in one transaction, on the first write connection to an older warehouse).
+
+Which formats keep their migrations: formats 1 to 3, all pre-release, and each later format adds
+its own. The embedding cache in an old warehouse took hours of GPU time to compute, so an old
+warehouse is migrated, never refused as too old (tests/warehouse/test_migrations.py checks that
+every format below FORMAT_VERSION has its step). The formats:
+
+- 1: zsbr up to commit c0a0d5a, before the format was stored: the derived tables of FORMAT_TABLES[1],
+  embed run logs in tables/embed/<dataset>/runs.jsonl, staging without owners.
+- 2: from 04c78f2: the zsbr_meta table, job-owned staging, and (from 0f92e51) embed_runs, filled
+  from the old run logs.
+- 3: from 7e270ad: tasks rows carry their parsed score aggregation (aggregate, last_n), retrievals
+  rows name the frame and box each decision shows, retrieval_tasks records the task that decided.
+- 4: the cache's vectors in files under vectors/ (vector_files), cache rows with vector_id and an
+  integer frame_id (frame_keys), no primary-key indexes on the cache tables, frame_scores.
+
+Every step is frozen code, written for its format: it runs the CREATE TABLE statements of the
+tables as they were at that format (FORMAT_TABLES, from schemas/*.json at the commits above) and
+its own private copy of any parsing it needs, never today's schemas/, zsbr.storage.db or a layer
+above. Today's code may change what it validates and how tables look; an old warehouse must still
+migrate the way it did when the step was written. So this module imports only the standard
+library, duckdb, pyarrow and zsbr.errors (tests/test_layering.py checks it), and a step, once
+written, is not edited: a new format adds FORMAT_TABLES[N + 1] (built from FORMAT_TABLES[N]) and
+a step `_migrate_N_to_N+1`, registered in MIGRATIONS. FORMAT_TABLES[FORMAT_VERSION] creates the
+tables schemas/ declares today, and a migrated warehouse has the tables of a new one
+(tests/warehouse/test_migrations.py checks both: schemas/ cannot change without a new format).
+
+A step gets (con, warehouse): a read-write DuckDB connection inside the step's transaction, and
+the zsbr.storage.warehouse.Warehouse (a step reads only its `root`, and names the paths of its
+format itself).
 """
 
 from __future__ import annotations
 
-from zsbr.storage.warehouse import Warehouse
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from zsbr.errors import ZsbrError
+
+# The CREATE TABLE statements of each format's derived tables in zsbr.duckdb, frozen.
+FORMAT_TABLES: dict[int, dict[str, str]] = {}
+
+FORMAT_TABLES[1] = {  # schemas/*.json at c0a0d5a
+    "boxes": """
+        CREATE TABLE IF NOT EXISTS "boxes" (
+            "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL, "step_index" INTEGER NOT NULL,
+            "camera" VARCHAR NOT NULL, "detector_key" VARCHAR NOT NULL, "rank" INTEGER NOT NULL,
+            "patch_index" INTEGER NOT NULL, "box_cxcywh" FLOAT[] NOT NULL, "box_xyxy" FLOAT[] NOT NULL,
+            "objectness" FLOAT, "class_embed" FLOAT[] NOT NULL, "logit_shift" FLOAT NOT NULL,
+            "logit_scale" FLOAT NOT NULL,
+            PRIMARY KEY ("dataset", "episode_id", "step_index", "camera", "detector_key", "rank")
+        )""",
+    "crops": """
+        CREATE TABLE IF NOT EXISTS "crops" (
+            "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL, "step_index" INTEGER NOT NULL,
+            "camera" VARCHAR NOT NULL, "detector_key" VARCHAR NOT NULL, "rank" INTEGER NOT NULL,
+            "clip_key" VARCHAR NOT NULL, "crop_xyxy" INTEGER[] NOT NULL, "image_embed" FLOAT[] NOT NULL,
+            PRIMARY KEY ("dataset", "episode_id", "step_index", "camera", "detector_key", "rank", "clip_key")
+        )""",
+    "frame_embeds": """
+        CREATE TABLE IF NOT EXISTS "frame_embeds" (
+            "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL, "step_index" INTEGER NOT NULL,
+            "camera" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL, "image_embed" FLOAT[] NOT NULL,
+            PRIMARY KEY ("dataset", "episode_id", "step_index", "camera", "clip_key")
+        )""",
+    "models": """
+        CREATE TABLE IF NOT EXISTS "models" (
+            "model_key" VARCHAR NOT NULL, "kind" VARCHAR NOT NULL, "family" VARCHAR NOT NULL,
+            "name_or_path" VARCHAR NOT NULL, "weights_sha256" VARCHAR NOT NULL, "dtype" VARCHAR NOT NULL,
+            "embed_dim" INTEGER NOT NULL, "image_size" INTEGER NOT NULL, "is_tiny_random" BOOLEAN NOT NULL,
+            "created_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("model_key")
+        )""",
+    "prompts": """
+        CREATE TABLE IF NOT EXISTS "prompts" (
+            "model_key" VARCHAR NOT NULL, "text" VARCHAR NOT NULL, "text_embed" FLOAT[] NOT NULL,
+            "created_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("model_key", "text")
+        )""",
+    "retrievals": """
+        CREATE TABLE IF NOT EXISTS "retrievals" (
+            "task" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL,
+            "margin" FLOAT, "detected" BOOLEAN NOT NULL, "retrieved" BOOLEAN NOT NULL,
+            "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL,
+            "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("task", "dataset", "episode_id")
+        )""",
+    "tasks": """
+        CREATE TABLE IF NOT EXISTS "tasks" (
+            "name" VARCHAR NOT NULL, "detect_prompts" VARCHAR[] NOT NULL,
+            "success_prompts" VARCHAR[] NOT NULL, "failure_prompts" VARCHAR[] NOT NULL,
+            "detector" VARCHAR NOT NULL, "clip" VARCHAR NOT NULL, "threshold" FLOAT NOT NULL,
+            "frame_rule" VARCHAR NOT NULL, "camera" VARCHAR, "crop" VARCHAR NOT NULL,
+            "no_detection_rule" VARCHAR NOT NULL, "origin" VARCHAR NOT NULL,
+            "created_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("name")
+        )""",
+}
+
+FORMAT_TABLES[2] = {  # schemas/*.json at 0f92e51 (to 7e270ad^): format 1's, and embed_runs
+    **FORMAT_TABLES[1],
+    "embed_runs": """
+        CREATE TABLE IF NOT EXISTS "embed_runs" (
+            "run_id" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "camera" VARCHAR NOT NULL,
+            "frames" VARCHAR NOT NULL, "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL,
+            "top_k" INTEGER NOT NULL, "k_crop" INTEGER NOT NULL, "all_patches" BOOLEAN NOT NULL,
+            "boxes_per_frame" INTEGER, "ranking" VARCHAR, "ranking_prompts" VARCHAR[],
+            "status" VARCHAR NOT NULL, "count_selected" BIGINT, "count_planned" BIGINT,
+            "count_box_frames" BIGINT, "count_extended" BIGINT, "boxes_written" BIGINT,
+            "crops_written" BIGINT, "frame_embeds_written" BIGINT, "started_at" TIMESTAMP WITH TIME ZONE,
+            "finished_at" TIMESTAMP WITH TIME ZONE, "zsbr_version" VARCHAR, PRIMARY KEY ("run_id")
+        )""",
+}
+
+FORMAT_TABLES[3] = {  # schemas/*.json at 7e270ad: tasks and retrievals gain columns, retrieval_tasks
+    **FORMAT_TABLES[2],
+    "retrieval_tasks": """
+        CREATE TABLE IF NOT EXISTS "retrieval_tasks" (
+            "task" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "definition" VARCHAR NOT NULL,
+            "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("task", "dataset")
+        )""",
+    "retrievals": """
+        CREATE TABLE IF NOT EXISTS "retrievals" (
+            "task" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL,
+            "margin" FLOAT, "detected" BOOLEAN NOT NULL, "retrieved" BOOLEAN NOT NULL,
+            "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL, "camera" VARCHAR,
+            "step_index" INTEGER, "rank" INTEGER, "score" FLOAT, "is_whole_image" BOOLEAN,
+            "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("task", "dataset", "episode_id")
+        )""",
+    "tasks": """
+        CREATE TABLE IF NOT EXISTS "tasks" (
+            "name" VARCHAR NOT NULL, "detect_prompts" VARCHAR[] NOT NULL,
+            "success_prompts" VARCHAR[] NOT NULL, "failure_prompts" VARCHAR[] NOT NULL,
+            "detector" VARCHAR NOT NULL, "clip" VARCHAR NOT NULL, "threshold" FLOAT NOT NULL,
+            "frame_rule" VARCHAR NOT NULL, "aggregate" VARCHAR NOT NULL, "last_n" INTEGER, "camera" VARCHAR,
+            "crop" VARCHAR NOT NULL, "no_detection_rule" VARCHAR NOT NULL, "origin" VARCHAR NOT NULL,
+            "created_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("name")
+        )""",
+}
+
+# Format 2's key/value table (format_version, views_fingerprint).
+_META_TABLE_2 = "CREATE TABLE IF NOT EXISTS zsbr_meta (key VARCHAR PRIMARY KEY, value VARCHAR NOT NULL)"
 
 
-def _migrate_1_to_2(con, warehouse: Warehouse) -> None:
-    """Format 2 adds the meta table, job-owned staging and embed_runs (filled from the old run logs)."""
-    from zsbr.embed.runs import import_legacy_runs
-    from zsbr.storage.db import derived_tables, ensure_table
+def _tables(con) -> set[str]:
+    return {r[0] for r in con.execute("SELECT table_name FROM duckdb_tables() WHERE schema_name = 'main'").fetchall()}
 
-    for table in derived_tables():
-        ensure_table(con, table)
+
+# --- 1 -> 2 ----------------------------------------------------------------------------------
+
+
+def _migrate_1_to_2(con, warehouse) -> None:
+    """Format 2 adds the meta table, job-owned staging (zsbr.storage.warehouse.Warehouse.recover
+    clears format 1's ownerless staging) and embed_runs, filled from the old run logs."""
+    con.execute(_META_TABLE_2)
+    for create in FORMAT_TABLES[2].values():  # a table format 1 lacked (never written) is created empty
+        con.execute(create)
     import_legacy_runs(con, warehouse)
 
 
-def _migrate_2_to_3(con, warehouse: Warehouse) -> None:
+# Format 1's run logs: one JSON line {"config": EmbedConfig, "summary": EmbedSummary} per embed run.
+_LEGACY_RUN_LOGS = "tables/embed/*/runs.jsonl"
+_EMBED_RUNS_2 = (
+    "run_id", "dataset", "camera", "frames", "detector_key", "clip_key", "top_k", "k_crop", "all_patches",
+    "boxes_per_frame", "ranking", "ranking_prompts", "status", "count_selected", "count_planned",
+    "count_box_frames", "count_extended", "boxes_written", "crops_written", "frame_embeds_written",
+    "started_at", "finished_at", "zsbr_version",
+)
+
+
+def import_legacy_runs(con, warehouse) -> int:
+    """Load format 1's run logs (tables/embed/<dataset>/runs.jsonl) into format 2's embed_runs.
+
+    Best effort: a line that cannot be read is skipped. Ids are derived from the file and line, so
+    importing twice adds nothing. The logs recorded no timestamps and no ranking prompts: OWLv2
+    runs are recorded as ranked by objectness, OWL-ViT v1 runs with an unrecorded ranking (NULL).
+    The files are left where they are. Returns the rows added.
+    """
+    con.execute(FORMAT_TABLES[2]["embed_runs"])
+    rows = []
+    for path in sorted(Path(warehouse.root).glob(_LEGACY_RUN_LOGS)):
+        try:
+            lines = path.read_text().splitlines()
+        except (OSError, UnicodeDecodeError):
+            continue
+        for number, line in enumerate(lines):
+            try:
+                rows.append(_legacy_run_row(json.loads(line), f"{path.parent.name}/{number}:{line}"))
+            except (ValueError, KeyError, TypeError, AttributeError):
+                continue
+    columns = ", ".join(f'"{c}"' for c in _EMBED_RUNS_2)
+    marks = ", ".join("?" for _ in _EMBED_RUNS_2)
+    added = 0
+    for row in rows:
+        inserted = con.execute(f"INSERT INTO embed_runs ({columns}) VALUES ({marks}) ON CONFLICT DO NOTHING", row)
+        added += inserted.fetchall()[0][0]
+    return added
+
+
+def _legacy_run_row(entry: dict, identity: str) -> list:
+    """One run log line as an embed_runs row (values in _EMBED_RUNS_2 order); raises on a bad line."""
+    config, summary = entry["config"], entry["summary"]
+    counts = summary.get("counts") or {}
+    text = {key: _text(summary[key]) for key in ("dataset", "camera", "frames", "detector_key", "clip_key")}
+    ranking = "objectness" if text["detector_key"].startswith("owlv2:") else None
+    return [
+        "legacy-" + hashlib.sha256(identity.encode()).hexdigest()[:20],
+        text["dataset"], text["camera"], text["frames"], text["detector_key"], text["clip_key"],
+        int(config["top_k"]), int(config["k_crop"]), bool(config["all_patches"]),
+        None, ranking, None, "done",  # boxes_per_frame, ranking, ranking_prompts, status
+        _count(summary.get("count_selected")), _count(summary.get("count_planned")),
+        None, None,  # count_box_frames, count_extended
+        _count(counts.get("boxes")), _count(counts.get("crops")), _count(counts.get("frame_embeds")),
+        None, None, None,  # started_at, finished_at, zsbr_version
+    ]
+
+
+def _text(value) -> str:
+    if not isinstance(value, str):
+        raise TypeError(f"expected a string, got {value!r}")
+    return value
+
+
+def _count(value) -> int | None:
+    return None if value is None else int(value)
+
+
+# --- 2 -> 3 ----------------------------------------------------------------------------------
+
+
+def _migrate_2_to_3(con, warehouse) -> None:
     """Format 3: tasks rows carry their parsed score aggregation (aggregate, last_n); retrievals
     rows name the frame and box each decision shows (NULL in the rows written before); the task
-    each retrieval was decided with is recorded in retrieval_tasks (created with the views)."""
-    from zsbr.retrieve.tasks import rewrite_tasks_table
-    from zsbr.storage.db import ensure_table
+    each retrieval was decided with is recorded in retrieval_tasks (none for the rows before)."""
+    if "embed_runs" not in _tables(con):  # a format 2 written before embed_runs (04c78f2 to 0f92e51)
+        import_legacy_runs(con, warehouse)
 
-    rewrite_tasks_table(con)
+    stored = con.execute('SELECT "name", "frame_rule" FROM tasks').fetchall()
+    parsed = [(name, *_aggregation_3(name, rule)) for name, rule in stored]
+    con.execute("ALTER TABLE tasks RENAME TO tasks_format_2")
+    con.execute(FORMAT_TABLES[3]["tasks"])
+    if parsed:
+        values = ", ".join("(?, ?, ?, ?::INTEGER)" for _ in parsed)
+        con.execute(
+            f"""
+            INSERT INTO tasks
+            SELECT t."name", t.detect_prompts, t.success_prompts, t.failure_prompts, t.detector, t.clip,
+                   t.threshold, p.frame_rule, p.aggregate, p.last_n, t.camera, t.crop, t.no_detection_rule,
+                   t.origin, t.created_at
+            FROM tasks_format_2 t JOIN (VALUES {values}) p("name", frame_rule, aggregate, last_n) USING ("name")
+            """,
+            [value for row in parsed for value in row],
+        )
+    con.execute("DROP TABLE tasks_format_2")
+
     con.execute("ALTER TABLE retrievals RENAME TO retrievals_format_2")
-    ensure_table(con, "retrievals")
+    con.execute(FORMAT_TABLES[3]["retrievals"])
     con.execute("INSERT INTO retrievals BY NAME SELECT * FROM retrievals_format_2")
     con.execute("DROP TABLE retrievals_format_2")
+    con.execute(FORMAT_TABLES[3]["retrieval_tasks"])
 
 
-MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3}  # from version N to N + 1
+def _aggregation_3(task: str, frame_rule: str) -> tuple[str, str, int | None]:
+    """A stored frame rule as format 3 parsed it (zsbr/frames.py ScoreAggregation at 7e270ad):
+    (the rule as format 3 writes it, aggregate, last_n). Format 2 stored last | max | mean_last:N."""
+    kind, _, arg = str(frame_rule).partition(":")
+    if kind == "last" and not arg:
+        return "last", "mean", 1
+    if kind == "max" and not arg:
+        return "max", "max", None
+    if kind == "mean_last" and arg.isdigit() and int(arg) >= 1:
+        n = int(arg)
+        return ("last" if n == 1 else f"mean_last:{n}"), "mean", n
+    raise ZsbrError(
+        f"cannot migrate the tasks row of {task!r}: frame rule {frame_rule!r} is not last, max or mean_last:N "
+        "(N >= 1); correct it in zsbr.duckdb (the DuckDB CLI), then migrate again"
+    )
+
+
+# --- 3 -> 4 ----------------------------------------------------------------------------------
+
+_KEY_4 = '"dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL, "step_index" INTEGER NOT NULL, "camera" VARCHAR NOT NULL'
+FORMAT_TABLES[4] = {  # schemas/*.json at the commit that made format 4: vectors in files, no key indexes
+    **FORMAT_TABLES[3],
+    "boxes": f"""
+        CREATE TABLE IF NOT EXISTS "boxes" (
+            {_KEY_4}, "frame_id" BIGINT NOT NULL, "detector_key" VARCHAR NOT NULL, "rank" INTEGER NOT NULL,
+            "patch_index" INTEGER NOT NULL, "box_cxcywh" FLOAT[] NOT NULL, "box_xyxy" FLOAT[] NOT NULL,
+            "objectness" FLOAT, "logit_shift" FLOAT NOT NULL, "logit_scale" FLOAT NOT NULL,
+            "vector_id" BIGINT NOT NULL
+        )""",
+    "crops": f"""
+        CREATE TABLE IF NOT EXISTS "crops" (
+            {_KEY_4}, "frame_id" BIGINT NOT NULL, "detector_key" VARCHAR NOT NULL, "rank" INTEGER NOT NULL,
+            "clip_key" VARCHAR NOT NULL, "crop_xyxy" INTEGER[] NOT NULL, "vector_id" BIGINT NOT NULL
+        )""",
+    "frame_embeds": f"""
+        CREATE TABLE IF NOT EXISTS "frame_embeds" (
+            {_KEY_4}, "frame_id" BIGINT NOT NULL, "clip_key" VARCHAR NOT NULL, "vector_id" BIGINT NOT NULL
+        )""",
+    "frame_keys": f"""
+        CREATE TABLE IF NOT EXISTS "frame_keys" (
+            "frame_id" BIGINT NOT NULL, {_KEY_4},
+            PRIMARY KEY ("dataset", "episode_id", "step_index", "camera")
+        )""",
+    "vector_files": """
+        CREATE TABLE IF NOT EXISTS "vector_files" (
+            "table_name" VARCHAR NOT NULL, "model_key" VARCHAR NOT NULL, "file" VARCHAR NOT NULL,
+            "dim" INTEGER NOT NULL, "dtype" VARCHAR NOT NULL, "count_vectors" BIGINT NOT NULL,
+            PRIMARY KEY ("table_name", "model_key")
+        )""",
+    "frame_scores": """
+        CREATE TABLE IF NOT EXISTS "frame_scores" (
+            "task" VARCHAR NOT NULL, "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL,
+            "dataset" VARCHAR NOT NULL, "camera" VARCHAR NOT NULL, "frame_id" BIGINT NOT NULL,
+            "rank" INTEGER NOT NULL, "logit" FLOAT NOT NULL, "count_candidates" INTEGER NOT NULL,
+            "crop_sim_success" FLOAT, "crop_sim_failure" FLOAT, "crop_margin" FLOAT,
+            "frame_sim_success" FLOAT, "frame_sim_failure" FLOAT, "frame_margin" FLOAT,
+            "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL
+        )""",
+}
+# Format 4's cache tables: the vector column each moves to a file, and whose model names the file.
+_VECTORS_4 = {"boxes": ("class_embed", "detector_key"), "crops": ("image_embed", "clip_key"),
+              "frame_embeds": ("image_embed", "clip_key")}
+_BATCH_4 = 32_768
+
+
+def _migrate_3_to_4(con, warehouse) -> None:
+    """Format 4: the cache's vectors move out of DuckDB into one append-only fp32 file per (table,
+    model) under vectors/ (vector_files counts the committed rows); cache rows carry vector_id and
+    an integer frame_id (frame_keys); the cache tables lose their primary-key indexes; a task's
+    frame scores are stored in frame_scores (empty until its next retrieval).
+
+    The files are written before the transaction commits: a failed or killed migration leaves
+    bytes that no vector_files row counts, and the next attempt starts each file over."""
+    for table in ("frame_keys", "vector_files", "frame_scores"):
+        con.execute(FORMAT_TABLES[4][table])
+    key = "dataset, episode_id, step_index, camera"
+    con.execute(f"""
+        INSERT INTO frame_keys
+        SELECT row_number() OVER (ORDER BY {key}), {key}
+        FROM (SELECT {key} FROM boxes UNION SELECT {key} FROM crops UNION SELECT {key} FROM frame_embeds)
+    """)
+    for table, (vector_column, model_column) in _VECTORS_4.items():
+        con.execute(f'ALTER TABLE "{table}" RENAME TO "{table}_format_3"')
+        con.execute(FORMAT_TABLES[4][table])
+        models = [r[0] for r in con.execute(f'SELECT DISTINCT "{model_column}" FROM "{table}_format_3" ORDER BY 1').fetchall()]
+        for model_key in models:
+            ids = _move_vectors_4(con, warehouse, table, vector_column, model_column, model_key)
+            con.register("zsbr_vector_ids", ids)
+            columns = [c for c in _columns(con, table) if c not in ("frame_id", "vector_id")]
+            con.execute(f"""
+                INSERT INTO "{table}" BY NAME
+                SELECT {', '.join(f'o."{c}"' for c in columns)}, k.frame_id, v.vector_id
+                FROM "{table}_format_3" o
+                JOIN zsbr_vector_ids v ON v.row_id = o.rowid
+                JOIN frame_keys k USING ({key})
+                ORDER BY v.vector_id
+            """)
+            con.unregister("zsbr_vector_ids")
+        con.execute(f'DROP TABLE "{table}_format_3"')
+
+
+def _columns(con, table: str) -> list[str]:
+    return [r[0] for r in con.execute(
+        "SELECT column_name FROM duckdb_columns() WHERE table_name = ? AND schema_name = 'main' ORDER BY column_index",
+        [table]).fetchall()]
+
+
+def _move_vectors_4(con, warehouse, table: str, vector_column: str, model_column: str, model_key: str):
+    """Write one model's vectors of a format 3 table to its format 4 file, in frame-key order;
+    record the file in vector_files; return (row_id, vector_id) of the old rows as Arrow."""
+    name = f"{table}/{hashlib.sha256(model_key.encode()).hexdigest()[:20]}-fp32.bin"
+    path = Path(warehouse.root) / "vectors" / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = con.sql(
+        f'SELECT rowid AS row_id, "{vector_column}" AS v FROM "{table}_format_3" WHERE "{model_column}" = $model '
+        "ORDER BY dataset, episode_id, step_index, camera, rowid",
+        params={"model": model_key},
+    ).to_arrow_reader(_BATCH_4)
+    row_ids, count, dim = [], 0, None
+    with open(path, "wb") as out:  # from the start: what a failed attempt wrote goes
+        for batch in rows:
+            values = batch.column("v").flatten().to_numpy(zero_copy_only=False).astype("<f4")
+            dim = dim or len(values) // max(batch.num_rows, 1)
+            out.write(values.tobytes())
+            row_ids.append(batch.column("row_id").to_numpy())
+            count += batch.num_rows
+        out.flush()
+        os.fsync(out.fileno())
+    con.execute("INSERT INTO vector_files VALUES (?, ?, ?, ?, 'fp32', ?)", [table, model_key, name, dim or 0, count])
+    row_ids = np.concatenate(row_ids) if row_ids else np.zeros(0, np.int64)
+    return pa.table({"row_id": row_ids, "vector_id": np.arange(count, dtype=np.int64)})
+
+
+MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3, 3: _migrate_3_to_4}  # from version N to N + 1

@@ -19,6 +19,7 @@ DuckDB list columns stream at a tenth of it (bench/README.md, "The cache at scal
 from __future__ import annotations
 
 import hashlib
+import mmap
 import os
 import threading
 from pathlib import Path
@@ -112,12 +113,46 @@ def append(con, root: Path, table: str, model_key: str, vectors: np.ndarray, dty
     return np.arange(count, count + len(data), dtype=np.int64)
 
 
-def open_file(con, root: Path, table: str, model_key: str) -> np.ndarray:
-    """The committed vectors of (table, model_key) as a read-only [count, dim] memory map
-    (an empty [0, 0] array when none are cached)."""
+class VectorFile:
+    """The committed vectors of one (table, model) as a connection's snapshot sees them.
+
+    `rows(ids)` maps only the span of the file that `ids` cover and unmaps it before returning
+    float32 copies: a scan over a file larger than memory holds one batch's pages at a time, and
+    what it read stays in the page cache, not in the process.
+    """
+
+    def __init__(self, path: Path | None, dtype: str, dim: int, count: int):
+        self.path, self.dtype, self.dim, self.count = path, DTYPES[dtype], dim, count
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __repr__(self) -> str:
+        return f"VectorFile({str(self.path)!r}, {self.count} x {self.dim} {self.dtype})"
+
+    def rows(self, ids) -> np.ndarray:
+        ids = np.asarray(ids, dtype=np.int64)
+        if not len(ids):
+            return np.zeros((0, self.dim), np.float32)
+        low, high = int(ids.min()), int(ids.max())
+        if low < 0 or high >= self.count:
+            raise ZsbrError(f"{self.path}: vector ids {low}..{high} outside the {self.count} committed")
+        row_bytes = self.dim * self.dtype.itemsize
+        start = low * row_bytes
+        offset = start - start % mmap.ALLOCATIONGRANULARITY
+        length = (high + 1) * row_bytes - offset
+        with open(self.path, "rb") as file, mmap.mmap(file.fileno(), length, offset=offset, access=mmap.ACCESS_READ) as span:
+            flat = np.frombuffer(span, dtype=self.dtype, count=(high + 1 - low) * self.dim, offset=start - offset)
+            out = flat.reshape(-1, self.dim)[ids - low].astype(np.float32, copy=True)
+            del flat
+        return out
+
+
+def open_file(con, root: Path | None, table: str, model_key: str) -> VectorFile:
+    """The committed vectors of (table, model_key) in `con`'s snapshot (none: an empty file)."""
     row = _file_row(con, table, model_key)
     if row is None or not row[3] or root is None:
-        return np.zeros((0, row[1] if row else 0), np.float32)
+        return VectorFile(None, DEFAULT_DTYPE, row[1] if row else 0, 0)
     name, dim, dtype, count = row
     path = vectors_dir(root) / name
     expected = count * dim * DTYPES[dtype].itemsize
@@ -128,22 +163,12 @@ def open_file(con, root: Path, table: str, model_key: str) -> np.ndarray:
             f"{table} vectors need: it is damaged; move {Path(root) / 'zsbr.duckdb'} and {vectors_dir(root)} "
             "aside and rebuild the cache with `zsbr embed` (the sources are intact)"
         )
-    return np.memmap(path, dtype=DTYPES[dtype], mode="r", shape=(count, dim))
+    return VectorFile(path, dtype, dim, count)
 
 
-def gather(vectors: np.ndarray, ids: np.ndarray) -> np.ndarray:
-    """float32 rows `ids` of a vector map (a slice, no copy of the index, where ids are one run)."""
-    ids = np.asarray(ids, dtype=np.int64)
-    if len(ids) and ids[-1] - ids[0] == len(ids) - 1 and (len(ids) < 2 or bool(np.all(np.diff(ids) == 1))):
-        rows = vectors[ids[0]: ids[-1] + 1]
-    else:
-        rows = vectors[ids]
-    return np.asarray(rows, dtype=np.float32)
-
-
-def read(con, root: Path, table: str, model_key: str, ids) -> np.ndarray:
+def read(con, root: Path | None, table: str, model_key: str, ids) -> np.ndarray:
     """The vectors `ids` of (table, model_key) as a float32 [len(ids), dim] array."""
-    return gather(open_file(con, root, table, model_key), ids)
+    return open_file(con, root, table, model_key).rows(ids)
 
 
 def of_rows(con, table: str, rows) -> np.ndarray:
