@@ -48,26 +48,30 @@ models-tiny: install
 
 # Benchmarks: random-weight default-size models measure speed only. The whole set takes about an
 # hour on 2 cores (embed ~30 min); run one with e.g. `make bench-embed`.
+# `make bench-embed BASELINE=9b09bd4`: the same bench at that commit too, side by side with HEAD
+# (several: BASELINE="9b09bd4 HEAD~3"; BASELINE_ROUNDS=2 alternates the order; bench/README.md).
+BENCH_BASELINE = $(foreach rev,$(BASELINE),--baseline $(rev))$(if $(BASELINE_ROUNDS), --baseline-rounds $(BASELINE_ROUNDS))
+
 bench: bench-ingest bench-embed bench-retrieve bench-train bench-concurrency bench-scale
 
 bench-ingest: install
-	$(PY) bench/ingest.py
+	$(PY) bench/ingest.py $(BENCH_BASELINE)
 
 bench-embed: install
-	$(PY) bench/embed.py --frames 32 --bf16-frames 4
+	$(PY) bench/embed.py --frames 32 --bf16-frames 4 $(BENCH_BASELINE)
 
 bench-retrieve: install
-	$(PY) bench/retrieve.py
+	$(PY) bench/retrieve.py $(BENCH_BASELINE)
 
 bench-train: install
-	$(PY) bench/train.py --threads 1
+	$(PY) bench/train.py --threads 1 $(BENCH_BASELINE)
 
 bench-scale: install
-	$(PY) bench/scale.py --frames 32 --batch-size 4 --ingest-gb 1
+	$(PY) bench/scale.py --frames 32 --batch-size 4 --ingest-gb 1 $(BENCH_BASELINE)
 
 bench-concurrency: install
-	$(PY) bench/concurrency.py --models tiny --repeats 2
-	$(PY) bench/concurrency.py --models default --frames 40 --repeats 1
+	$(PY) bench/concurrency.py --models tiny --repeats 2 $(BENCH_BASELINE)
+	$(PY) bench/concurrency.py --models default --frames 40 --repeats 1 $(BENCH_BASELINE)
 
 demo: install
 	$(PY) jobs/demo.py

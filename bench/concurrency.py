@@ -8,11 +8,16 @@ default-size random-weight OWL-ViT B/32 + CLIP B/32 (SPEED ONLY), dtype bf16 whe
 AMX / AVX512-BF16, else fp32.
 
     .venv/bin/python bench/concurrency.py [--models tiny|default] [--frames 60] [--repeats 2]
+
+The runs and the ratio are printed and written to bench/out/concurrency_<models>.json.
+--baseline REV: the same run at REV too, after HEAD's, and the figures side by side (bench/baseline.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import re
 import shutil
 import statistics
@@ -25,6 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # tests.fixtures and tests.processes: real-format files, real processes
 
+from bench.baseline import add_baseline_argument, compare  # noqa: E402
 from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
 from tests.processes import Poller, zsbr_command  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
@@ -33,6 +39,37 @@ from zsbr.models.tiny import write_random_models  # noqa: E402
 from zsbr.storage.warehouse import Warehouse  # noqa: E402
 
 RATE = re.compile(r"computed in ([\d.]+) s \(([\d.]+) frames/s\)")
+OUT = ROOT / "bench" / "out"
+# a run's line as printed below (revisions before the JSON file are read back from their stdout)
+RUN_LINE = re.compile(r"^  (alone|with reader)\s+([\d.]+) frames/s \(([\d.]+) s\)"
+                      r"(?:, (\d+) reads, wait median ([\d.]+) s, max ([\d.]+) s)?$", re.M)
+
+
+def summarize(runs: list[dict]) -> dict:
+    alone = [r["rate"] for r in runs if not r["reader"]]
+    beside = [r["rate"] for r in runs if r["reader"]]
+    return {"runs": runs, "alone_frames_per_s": statistics.mean(alone),
+            "with_reader_frames_per_s": statistics.mean(beside),
+            "with_reader_over_alone": statistics.mean(beside) / statistics.mean(alone),
+            "longest_read_seconds": max(r["max_wait"] for r in runs)}
+
+
+def parse_stdout(text: str) -> dict | None:
+    """The report of a revision that only printed it."""
+    runs = [{"reader": m[1] == "with reader", "rate": float(m[2]), "seconds": float(m[3]),
+             "reads": int(m[4] or 0), "median_wait": float(m[5] or 0), "max_wait": float(m[6] or 0)}
+            for m in RUN_LINE.finditer(text)]
+    if not any(r["reader"] for r in runs) or all(r["reader"] for r in runs):
+        return None
+    return summarize(runs)
+
+
+FIGURES = [  # what --baseline compares (bench/baseline.py)
+    ("embed alone frames/s (mean)", lambda r: r["alone_frames_per_s"], "{:.2f}"),
+    ("embed with a reader frames/s (mean)", lambda r: r["with_reader_frames_per_s"], "{:.2f}"),
+    ("with reader / alone (goal >= 0.95)", lambda r: r["with_reader_over_alone"], "{:.3f}"),
+    ("longest read (s)", lambda r: r["longest_read_seconds"], "{:.3f}"),
+]
 
 
 def cpu_has_bf16() -> bool:
@@ -72,7 +109,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=60, help="frames embedded per run (episodes x 10 steps)")
     parser.add_argument("--repeats", type=int, default=2, help="pairs of runs (alone, with reader)")
     parser.add_argument("--batch-size", type=int, default=8)
+    add_baseline_argument(parser)
     args = parser.parse_args(argv)
+    if args.baseline:
+        return compare(__file__, sys.argv[1:] if argv is None else argv, args.baseline, FIGURES,
+                       rounds=args.baseline_rounds, output=f"bench/out/concurrency_{args.models}.json",
+                       parse_stdout=parse_stdout)
+    load_before = os.getloadavg()
     dtype = "bf16" if args.models == "default" and cpu_has_bf16() else "fp32"
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -83,16 +126,20 @@ def main(argv: list[str] | None = None) -> int:
         ingest_source(Warehouse(template), IngestConfig("robomimic", str(path), "bench"), progress=False)
         runs = [embed_once(template, tmp / "work", models, dtype, args.batch_size, reader=bool(i % 2))
                 for i in range(2 * args.repeats)]
-    alone = [r["rate"] for r in runs if not r["reader"]]
-    beside = [r["rate"] for r in runs if r["reader"]]
     print(f"embed of {args.frames} frames ({args.models} random models, {dtype}, batch {args.batch_size}), "
           f"{args.repeats} pair(s) of runs, alternating:")
     for r in runs:
         extra = f", {r['reads']} reads, wait median {r['median_wait']:.3f} s, max {r['max_wait']:.3f} s" if r["reader"] else ""
         print(f"  {'with reader' if r['reader'] else 'alone      '}  {r['rate']:7.2f} frames/s ({r['seconds']:.1f} s){extra}")
-    ratio = statistics.mean(beside) / statistics.mean(alone)
-    print(f"with a reader every second: {ratio:.3f} x the throughput alone (goal >= 0.95); "
-          f"longest read {max(r['max_wait'] for r in runs):.3f} s")
+    report = summarize(runs)
+    print(f"with a reader every second: {report['with_reader_over_alone']:.3f} x the throughput alone (goal >= 0.95); "
+          f"longest read {report['longest_read_seconds']:.3f} s")
+    report.update(models=args.models, frames=args.frames, dtype=dtype, batch_size=args.batch_size,
+                  load_average_before=load_before, load_average_after=os.getloadavg())
+    OUT.mkdir(parents=True, exist_ok=True)
+    path = OUT / f"concurrency_{args.models}.json"
+    path.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {path}")
     return 0
 
 

@@ -12,6 +12,9 @@ measures bf16 on the first M of those frames):
   cache     bytes per frame: the rows' payload, and how much the DuckDB file grew
 
     .venv/bin/python bench/embed.py [--frames 32] [--bf16-frames M] [--dtypes fp32,bf16] [--detector owlvit|owlv2]
+                                    [--baseline REV ...]
+
+--baseline REV: the same run at REV too, after HEAD's, and the figures side by side (bench/baseline.py).
 """
 
 from __future__ import annotations
@@ -30,9 +33,10 @@ sys.path.insert(0, str(ROOT))  # tests.fixtures builds the frames in the real ro
 
 import torch  # noqa: E402
 
+from bench.baseline import add_baseline_argument, compare  # noqa: E402
 from bench.columns import format_columns  # noqa: E402
 from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
-from zsbr import db  # noqa: E402
+from zsbr.storage import db  # noqa: E402
 from zsbr.embed import EmbedConfig, fill_missing_crops, run_embed  # noqa: E402
 from zsbr.embed.mapper import crop_window  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
@@ -198,6 +202,31 @@ def report(results: list[dict]) -> str:
     return "\n".join(format_columns(header + rows, results))
 
 
+def figures(dtypes: list[str]) -> list:
+    """The figures --baseline compares, per dtype (bench/baseline.py)."""
+    def of(dtype, key, *more):
+        def get(out):
+            value = next(r for r in out["results"] if r["dtype"] == dtype)[key]
+            for k in more:
+                value = value[k]
+            return value
+        return get
+
+    rows = []
+    for d in dtypes:
+        rows += [
+            (f"{d} job frames/s", of(d, "job_frames_per_s"), "{:.2f}"),
+            (f"{d} floor frames/s", of(d, "floor_frames_per_s"), "{:.2f}"),
+            (f"{d} job / floor", of(d, "job_over_floor"), "{:.2f}"),
+            (f"{d} naive path, one task (s)", of(d, "naive_task_seconds"), "{:.2f}"),
+            (f"{d} embed / naive one task", of(d, "embed_over_naive_task"), "{:.2f}"),
+            (f"{d} zsbr, each further task (s)", of(d, "zsbr_further_task", "seconds"), "{:.3f}"),
+            (f"{d} cache payload per frame (B)", of(d, "cache_payload_bytes_per_frame_total"), "{:.0f}"),
+            (f"{d} DuckDB growth per frame (B)", of(d, "duckdb_growth_bytes_per_frame"), "{:.0f}"),
+        ]
+    return rows
+
+
 @entry_point("bench/embed")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -208,7 +237,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", choices=("base", "tiny"), default="base", help="tiny: a quick check of the bench itself")
     parser.add_argument("--threads", type=int, default=os.cpu_count())
     parser.add_argument("--out", type=Path, default=OUT / "embed.json")
+    add_baseline_argument(parser)
     args = parser.parse_args(argv)
+    if args.baseline:
+        output = "bench/out/embed.json" if args.out == OUT / "embed.json" else str(args.out)
+        return compare(__file__, sys.argv[1:] if argv is None else argv, args.baseline, figures(args.dtypes.split(",")),
+                       rounds=args.baseline_rounds, output=output)
     torch.set_num_threads(args.threads)
     models_dir = OUT / "models" / args.size
     if not all((models_dir / f / "config.json").is_file() for f in (args.detector, "clip")):

@@ -16,6 +16,8 @@ Goal: ingest at least half the read rate (MB/s of those arrays), peak memory und
   decode: PyAV alone decodes the same frames (per episode: seek, decode forward, RGB only the wanted ones)
   ingest: `zsbr ingest lerobot --frames RULE` into a fresh warehouse (decode + PNG + Parquet)
 Goal: ingest within 1.5x the decode floor's time.
+
+--baseline REV: the same run at REV too, after HEAD's, and the figures side by side (bench/baseline.py).
 """
 
 from __future__ import annotations
@@ -29,11 +31,14 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-from zsbr.entry import entry_point
-
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's zsbr and bench/, as the other bench scripts
+
+import numpy as np  # noqa: E402
+
+from bench.baseline import add_baseline_argument, compare  # noqa: E402
+from zsbr.entry import entry_point  # noqa: E402
+
 OUT = Path(__file__).resolve().parent / "out"
 LEROBOT_RULES = ("last", "stride:5")
 LEROBOT_CAMERA = "observation.images.front"
@@ -119,8 +124,7 @@ def lerobot_frame(index: int, camera: int = 0) -> np.ndarray:
 
 
 def generate_lerobot(root: Path, episodes: int, steps: int) -> None:
-    sys.path.insert(0, str(ROOT))  # tests.fixtures writes the real LeRobot v3.0 layout
-    from tests.fixtures.lerobot import write_lerobot_v3
+    from tests.fixtures.lerobot import write_lerobot_v3  # the real LeRobot v3.0 layout
 
     tmp = root.with_suffix(".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -230,8 +234,28 @@ def run_phase(*args: str) -> dict:
     return result
 
 
+def figures(fmt: str) -> list:
+    """The figures --baseline compares (bench/baseline.py)."""
+    if fmt == "lerobot":
+        return [row for rule in LEROBOT_RULES for row in (
+            (f"{rule}: decode floor frames/s", lambda r, rule=rule: r[rule]["decode_floor"]["frames_per_s"], "{:.1f}"),
+            (f"{rule}: ingest frames/s", lambda r, rule=rule: r[rule]["ingest"]["frames_per_s"], "{:.1f}"),
+            (f"{rule}: ingest / floor time", lambda r, rule=rule: r[rule]["ingest_over_floor_time"], "{:.2f}"),
+            (f"{rule}: ingest peak RSS (MB)", lambda r, rule=rule: r[rule]["ingest"]["peak_rss_mb"], "{:.0f}"),
+        )]
+    return [
+        ("h5py read MB/s", lambda r: r["h5py_read"]["MB_per_s"], "{:.1f}"),
+        ("ingest MB/s", lambda r: r["ingest"]["MB_per_s"], "{:.1f}"),
+        ("ingest / read rate (goal >= 0.5)", lambda r: r["ingest_over_read_rate"], "{:.3f}"),
+        ("ingest steps/s", lambda r: r["ingest"]["steps_per_s"], "{:.0f}"),
+        ("ingest s", lambda r: r["ingest"]["seconds"], "{:.2f}"),
+        ("ingest peak RSS (MB, goal < 1024)", lambda r: r["ingest"]["peak_rss_mb"], "{:.0f}"),
+        ("Parquet written (GB)", lambda r: r["ingest"]["parquet_gb"], "{:.3f}"),
+    ]
+
+
 @entry_point("bench/ingest")
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size-gb", type=float, default=1.0)
     parser.add_argument("--keep", action="store_true", help="keep the generated file for the next run")
@@ -239,7 +263,12 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=30, help="lerobot: episodes to generate")
     parser.add_argument("--steps", type=int, default=120, help="lerobot: steps (frames) per episode")
     parser.add_argument("--phase", nargs="+", help=argparse.SUPPRESS)
-    args = parser.parse_args()
+    add_baseline_argument(parser)
+    args = parser.parse_args(argv)
+    if args.baseline and not args.phase:
+        output = "bench/out/ingest_lerobot.json" if args.format == "lerobot" else "bench/out/ingest.json"
+        return compare(__file__, sys.argv[1:] if argv is None else argv, args.baseline, figures(args.format),
+                       rounds=args.baseline_rounds, output=output)
     if args.phase:
         name, *rest = args.phase
         phases = {"read": phase_read, "ingest": phase_ingest, "decode": phase_decode,

@@ -18,6 +18,8 @@ rate with 2 workers. The Ray rows' per-worker summaries (read, arrow, write) are
 
     .venv/bin/python bench/scale.py [--frames 32] [--batch-size 4] [--dtype auto] [--cpus 2] [--ingest-gb 1]
     .venv/bin/python bench/scale.py --only ingest      # or --only embed
+
+--baseline REV: the same run at REV too, after HEAD's, and the figures side by side (bench/baseline.py).
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # tests.fixtures builds the frames in the real robomimic format
 
+from bench.baseline import add_baseline_argument, compare  # noqa: E402
 from bench.columns import format_columns  # noqa: E402
 from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
 from zsbr.embed import EmbedConfig, run_embed  # noqa: E402
@@ -146,6 +149,32 @@ def bench_ingest(tmp: Path, size_gb: float, runs: int) -> list[dict]:
     return rows
 
 
+ENGINES = ("local 1t", "local 2t", "ray 1", "ray 2")
+INGEST_ENGINES = ("h5py read", "local", "ray 1", "ray 2")
+
+
+def _row(rows: list[dict], engine: str) -> dict:
+    return next(r for r in rows if r["engine"] == engine)
+
+
+def figures(embed: bool, ingest: bool) -> list:
+    """The figures --baseline compares (bench/baseline.py)."""
+    rows = []
+    if embed:
+        for e in ENGINES:
+            rows.append((f"embed {e}: job frames/s", lambda r, e=e: _row(r["results"], e)["frames_per_s"], "{:.2f}"))
+            rows.append((f"embed {e}: steady frames/s", lambda r, e=e: _row(r["results"], e)["steady_frames_per_s"],
+                         "{:.2f}"))
+        rows.append(("ray overhead per batch (s)", lambda r: r["overhead"]["ray_overhead_seconds_per_batch"],
+                     "{:+.3f}"))
+    rows.append(("ray.init (s)", lambda r: r["meta"]["ray_init_seconds"], "{:.1f}"))
+    if ingest:
+        for e in INGEST_ENGINES:
+            rows.append((f"ingest {e}: MB/s", lambda r, e=e: _row(r["ingest"], e)["MB_per_s"], "{:.0f}"))
+        rows.append(("ingest ray 2 / h5py read", lambda r: _row(r["ingest"], "ray 2")["over_read_rate"], "{:.2f}"))
+    return rows
+
+
 @entry_point("bench/scale")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -158,7 +187,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ingest-runs", type=int, default=2, help="runs of each ingest row (the best is reported)")
     parser.add_argument("--only", choices=("embed", "ingest"), help="run one part of the bench (default: both)")
     parser.add_argument("--out", type=Path, default=OUT / "scale.json")
+    add_baseline_argument(parser)
     args = parser.parse_args(argv)
+    if args.baseline:
+        output = "bench/out/scale.json" if args.out == OUT / "scale.json" else str(args.out)
+        parts = figures(args.only != "ingest", args.only != "embed" and args.ingest_gb > 0)
+        return compare(__file__, sys.argv[1:] if argv is None else argv, args.baseline, parts,
+                       rounds=args.baseline_rounds, output=output)
     import ray
 
     embed, ingest_gb = args.only != "ingest", args.ingest_gb if args.only != "embed" else 0

@@ -9,6 +9,9 @@ Image training (--image-steps > 0): jobs/train/bc_rnn_gmm_image.toml (LSTM 1000,
 through the conv encoder, proprioception) on the same dataset with per-step PNG frames.
 Rollouts: the low-dim policy acting in robosuite NutAssemblySquare (no cameras), one process.
 Peak memory is the process's maximum resident set size after each phase.
+The report is printed and written to bench/out/train.json.
+
+--baseline REV: the same run at REV too, after HEAD's, and the figures side by side (bench/baseline.py).
 """
 
 from __future__ import annotations
@@ -23,11 +26,13 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from bench.baseline import add_baseline_argument, compare  # noqa: E402
 from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
 from zsbr.ingest import IngestConfig, ingest_source  # noqa: E402
@@ -44,6 +49,22 @@ def peak_rss_mb() -> float:
 
 
 IMAGE_CONFIG = DEFAULT_CONFIG_PATH.parent / "bc_rnn_gmm_image.toml"
+OUT = ROOT / "bench" / "out"
+
+# The figures --baseline compares (bench/baseline.py); revisions before bench/out/train.json
+# printed the same report on stdout, which is read back from there.
+FIGURES = [
+    ("train grad steps/s", lambda r: r["train"]["grad_steps_per_s"], "{:.3f}"),
+    ("train samples/s", lambda r: r["train"]["samples_per_s"], "{:.1f}"),
+    ("sampler batches/s (first epoch)", lambda r: r["train"]["sampler_batches_per_s"], "{:.1f}"),
+    ("first epoch read + batch (s)", lambda r: r["train"]["first_epoch_read_and_batch_s"], "{:.3f}"),
+    ("train peak RSS (MB)", lambda r: r["train"]["peak_rss_mb"], "{:.0f}"),
+    ("rollout steps/s", lambda r: r["rollout"]["rollout_steps_per_s"], "{:.2f}"),
+    ("rollout policy ms/step", lambda r: r["rollout"]["policy_ms_per_step"], "{:.2f}"),
+    ("rollout env ms/step", lambda r: r["rollout"]["env_ms_per_step"], "{:.2f}"),
+    ("image train grad steps/s", lambda r: r["train_image"]["grad_steps_per_s"], "{:.3f}"),
+    ("image train peak RSS (MB)", lambda r: r["train_image"]["peak_rss_mb"], "{:.0f}"),
+]
 
 
 def bench_training(root: Path, steps: int, warmup: int, episodes: int, length: int, config_path: Path) -> dict:
@@ -121,7 +142,7 @@ def bench_rollout(policy: BCRNNGMM, config, steps: int) -> dict:
 
 
 @entry_point("bench/train")
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=30, help="timed gradient steps")
     parser.add_argument("--warmup", type=int, default=3)
@@ -130,7 +151,11 @@ def main() -> int:
     parser.add_argument("--rollout-steps", type=int, default=200)
     parser.add_argument("--image-steps", type=int, default=3, help="timed gradient steps of the image config (0: skip)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    args = parser.parse_args()
+    add_baseline_argument(parser)
+    args = parser.parse_args(argv)
+    if args.baseline:
+        return compare(__file__, sys.argv[1:] if argv is None else argv, args.baseline, FIGURES,
+                       rounds=args.baseline_rounds, output="bench/out/train.json")
     if args.threads:
         torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
@@ -143,6 +168,8 @@ def main() -> int:
             report["train_image"] = bench_training(Path(tmp), args.image_steps, 1, args.episodes, args.episode_length,
                                                    IMAGE_CONFIG)[0]
     print(json.dumps(report, indent=2))
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / "train.json").write_text(json.dumps(report, indent=2) + "\n")
     return 0
 
 
