@@ -154,50 +154,6 @@ def drop_command(dataset: str, camera: str, detector_key: str) -> str:
     return f'zsbr sql --write --allow-cache-loss "{delete}"'
 
 
-def import_legacy_runs(con, warehouse) -> int:
-    """Load the run logs of older warehouses (tables/embed/<dataset>/runs.jsonl) into embed_runs.
-
-    Best effort, for the format 1 -> 2 migration: a line that cannot be read is skipped. Ids are
-    derived from the file and line, so importing twice adds nothing. Legacy logs recorded no
-    timestamps and no ranking prompts: OWLv2 runs are recorded as ranked by objectness, OWL-ViT
-    v1 runs with an unrecorded ranking. The files are left where they are. Returns the rows added.
-    """
-    db.ensure_table(con, "embed_runs")
-    rows = []
-    for path in sorted(warehouse.table_dir("embed").glob("*/runs.jsonl")):
-        try:
-            lines = path.read_text().splitlines()
-        except OSError:
-            continue
-        for number, line in enumerate(lines):
-            try:
-                rows.append(_legacy_row(json.loads(line), f"{path.parent.name}/{number}:{line}"))
-            except (ValueError, KeyError, TypeError, AttributeError):
-                continue
-    if not rows:
-        return 0
-    return db.insert(con, "embed_runs", rows, "ON CONFLICT DO NOTHING")
-
-
-def _legacy_row(entry: dict, identity: str) -> dict:
-    config, summary = entry["config"], entry["summary"]
-    counts = summary.get("counts") or {}
-    detector_key = summary["detector_key"]
-    ranking = OBJECTNESS if detector_key.startswith("owlv2:") else None
-    run = EmbedRun(
-        dataset=summary["dataset"], camera=summary["camera"], frames=summary["frames"],
-        detector_key=detector_key, clip_key=summary["clip_key"],
-        top_k=int(config["top_k"]), k_crop=int(config["k_crop"]), all_patches=bool(config["all_patches"]),
-        boxes_per_frame=None, ranking=ranking, ranking_prompts=None, status="done",
-        count_selected=summary.get("count_selected"), count_planned=summary.get("count_planned"),
-        boxes_written=counts.get("boxes"), crops_written=counts.get("crops"),
-        frame_embeds_written=counts.get("frame_embeds"),
-        started_at=None, zsbr_version=None,
-        run_id="legacy-" + hashlib.sha256(identity.encode()).hexdigest()[:20],
-    )
-    return run.row()
-
-
 def settings_summary(con):
     """Per (dataset, camera, detector, clip): what the recorded runs asked for (a relation)."""
     return con.sql(

@@ -17,7 +17,7 @@ from functools import cached_property
 
 from zsbr import catalog
 from zsbr.storage import schemas
-from zsbr.storage.db import ensure_table, insert, transaction
+from zsbr.storage.db import insert, transaction
 from zsbr.errors import ZsbrError
 from zsbr.frames import ScoreAggregation
 from zsbr.storage.warehouse import check_identifier
@@ -152,18 +152,6 @@ _TASK_FIELDS = {f.name for f in fields(Task)}
 def _from_row(row: dict) -> Task:
     """The Task of a tasks row or a written definition (derived columns and created_at left out)."""
     return Task(**{k: v for k, v in row.items() if k in _TASK_FIELDS})
-
-
-def rewrite_tasks_table(con) -> None:
-    """Recreate `tasks` from its contract, each row rewritten from its Task (a migration's step:
-    columns derived since the row was written are filled)."""
-    relation = con.execute("SELECT * FROM tasks")
-    columns = [d[0] for d in relation.description]
-    rows = [dict(zip(columns, values)) for values in relation.fetchall()]
-    con.execute("DROP TABLE tasks")
-    ensure_table(con, "tasks")
-    if rows:
-        insert(con, "tasks", [{**_from_row(row).row(), "created_at": row["created_at"]} for row in rows])
 
 
 def written_task(con, name: str, dataset: str) -> Task | None:

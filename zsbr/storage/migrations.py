@@ -20,7 +20,7 @@ tables as they were at that format (FORMAT_TABLES, from schemas/*.json at the co
 its own private copy of any parsing it needs, never today's schemas/, zsbr.storage.db or a layer
 above. Today's code may change what it validates and how tables look; an old warehouse must still
 migrate the way it did when the step was written. So this module imports only the standard
-library, duckdb, pyarrow and zsbr.errors (tests/test_layering.py checks it), and a step, once
+library, duckdb, pyarrow, numpy and zsbr.errors (tests/test_layering.py checks it), and a step, once
 written, is not edited: a new format adds FORMAT_TABLES[N + 1] (built from FORMAT_TABLES[N]) and
 a step `_migrate_N_to_N+1`, registered in MIGRATIONS. FORMAT_TABLES[FORMAT_VERSION] creates the
 tables schemas/ declares today, and a migrated warehouse has the tables of a new one
