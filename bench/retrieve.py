@@ -1,17 +1,22 @@
 """Benchmark a new task's retrieval over synthetic caches, against the numpy floor.
 
-For each cache size (default 10k, 30k, 100k frames; each frame with 8 candidate boxes and 8
-crop embeddings, 512-d, plus a whole-frame embedding: 1.6M vectors at 100k) it times, in one run:
+For each cache size (default 10k, 100k, 300k frames; `--frames 1000000` reaches a million;
+each frame with 8 candidate boxes and 8 crop embeddings, 512-d, plus a whole-frame embedding:
+17M vectors at 1M) it builds the cache in chunks through the project's own cache writer
+(zsbr.storage.cache, as an embed commits) and times, in one run:
   zsbr      a new task end to end: text encoders on its 3 prompts (default-size models with
-            RANDOM weights: speed only), the sql/ views, writing `retrievals`
-  floor     the same arithmetic as dense numpy matrix products over arrays in memory:
+            RANDOM weights: speed only), scoring (retrieve.scoring), the sql/ views, writing
+            `retrievals`; and the same less the text encoders (a fixed cost)
+  floor     the same arithmetic as dense numpy matrix products over arrays in memory, chunk by
+            chunk (the chunks are regenerated from their seeds; only the arithmetic is timed):
             logits = (C q + shift) * scale, argmax per frame, the chosen crops times (s, f)
-and reports zsbr / floor, seconds per 1k frames (linear growth), the peak memory the retrieval
-added, and the naive path's estimated cost for the same frames (the per-frame figure of
-bench/out/embed.json, written by bench/embed.py; where it is absent, the figures recorded in
-bench/README.md).
+and reports zsbr / floor, the peak memory the retrieval added (resident set), whether its
+decisions equal the floor's, the cache's bytes on disk per frame, and an embed commit's latency
+at that size (open, 256 frames = 2,048 boxes + 2,048 crops + 256 frame embeds, close).
+`--vector-dtype fp32,fp16` builds each size once per storage dtype and reports the fraction of
+decisions fp16 changes against fp32. `--baseline REV` runs the same at REV (bench/baseline.py).
 
-    .venv/bin/python bench/retrieve.py [--frames 10000,30000,100000] [--repeat 3]
+    .venv/bin/python bench/retrieve.py [--frames 10000,100000,300000] [--repeat 3] [--baseline 9b09bd4]
 """
 
 from __future__ import annotations
@@ -20,30 +25,31 @@ import argparse
 import json
 import os
 import platform
+import statistics
 import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
-import duckdb
 import numpy as np
 import pyarrow as pa
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.baseline import add_baseline_argument, compare  # noqa: E402
 from bench.columns import format_columns  # noqa: E402
-from zsbr import db  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
 from zsbr.retrieve.retrieve import RetrieveConfig, retrieve  # noqa: E402
-from zsbr.storage.db import insert, transaction  # noqa: E402
 from zsbr.retrieve.tasks import Task, add_task  # noqa: E402
+from zsbr.storage import cache, db  # noqa: E402
 from zsbr.storage.warehouse import Warehouse  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 BOXES, CROPS, DIM = 8, 8, 512
 CHUNK = 10_000  # frames generated and inserted at a time
+COMMIT_FRAMES = 256  # an embed commit's frames, for the latency figure
 DATASET, CAMERA = "bench", "agentview"
 # bench/README.md "The naive path's cost": OWL-ViT B/32 at 768 px 0.57 frames/s, CLIP B/32 6.5
 # crops/s (fp32, random weights, 2-core CPU); the naive path runs the detector on the frame and
@@ -63,65 +69,89 @@ def vectors(x: np.ndarray) -> pa.Array:
     )
 
 
-def build_cache(warehouse: Warehouse, n: int, detector_key: str, clip_key: str, seed: int = 0) -> dict:
-    """Write a synthetic cache of n frames; return the same numbers as arrays for the floor."""
-    rng = np.random.default_rng(seed)
-    arrays = {"class_embed": [], "shift": [], "scale": [], "crop_embed": []}
-    con = db.connect(warehouse)
-    try:
-        for start in range(0, n, CHUNK):
-            m = min(CHUNK, n - start)
-            episodes = np.array([f"ep_{i:07d}" for i in range(start, start + m)], dtype=object)
-            frame_key = {
-                "dataset": [DATASET] * m, "episode_id": episodes.tolist(),
-                "step_index": np.full(m, 49, np.int32), "camera": [CAMERA] * m,
-            }
-            per_box = {k: np.repeat(np.asarray(v, dtype=object if k != "step_index" else np.int32), BOXES)
-                       for k, v in frame_key.items()}
-            ranks = np.tile(np.arange(BOXES, dtype=np.int32), m)
-            class_embed = unit_rows(rng, m * BOXES)
-            shift = rng.normal(-8.0, 3.0, m * BOXES).astype(np.float32)
-            scale = rng.uniform(0.5, 2.0, m * BOXES).astype(np.float32)
-            crop_embed = unit_rows(rng, m * CROPS)
-            boxes = pa.table({
-                **{k: pa.array(v) for k, v in per_box.items()},
-                "detector_key": pa.array([detector_key] * (m * BOXES)), "rank": ranks, "patch_index": ranks,
-                "box_cxcywh": vectors(np.tile(np.float32([[0.5, 0.5, 0.2, 0.2]]), (m * BOXES, 1))),
-                "box_xyxy": vectors(np.tile(np.float32([[34, 34, 50, 50]]), (m * BOXES, 1))),
-                "objectness": pa.nulls(m * BOXES, pa.float32()),
-                "class_embed": vectors(class_embed), "logit_shift": shift, "logit_scale": scale,
-            })
-            crops = pa.table({
-                **{k: pa.array(v) for k, v in per_box.items()},
-                "detector_key": pa.array([detector_key] * (m * CROPS)), "rank": ranks,
-                "clip_key": pa.array([clip_key] * (m * CROPS)),
-                "crop_xyxy": vectors(np.tile(np.int32([[34, 34, 50, 50]]), (m * CROPS, 1))),
-                "image_embed": vectors(crop_embed),
-            })
-            frames = pa.table({**{k: pa.array(v) for k, v in frame_key.items()},
-                               "clip_key": pa.array([clip_key] * m), "image_embed": vectors(unit_rows(rng, m))})
-            with transaction(con):
-                insert(con, "boxes", boxes)
-                insert(con, "crops", crops)
-                insert(con, "frame_embeds", frames)
-            for key, value in (("class_embed", class_embed), ("shift", shift), ("scale", scale), ("crop_embed", crop_embed)):
-                arrays[key].append(value)
-        con.execute("CHECKPOINT")
-    finally:
-        con.close()
-    return {k: np.concatenate(v) for k, v in arrays.items()}
+def chunk_arrays(seed: int, start: int, m: int) -> dict:
+    """The numbers of frames start .. start + m: the same every time (the floor regenerates them)."""
+    rng = np.random.default_rng([seed, start])
+    return {
+        "class_embed": unit_rows(rng, m * BOXES),
+        "shift": rng.normal(-8.0, 3.0, m * BOXES).astype(np.float32),
+        "scale": rng.uniform(0.5, 2.0, m * BOXES).astype(np.float32),
+        "crop_embed": unit_rows(rng, m * CROPS),
+        "frame_embed": unit_rows(rng, m),
+    }
 
 
-def numpy_floor(arrays: dict, q: np.ndarray, s: np.ndarray, f: np.ndarray, threshold: float) -> tuple[float, np.ndarray]:
+def chunk_rows(arrays: dict, start: int, m: int, detector_key: str, clip_key: str) -> dict[str, pa.Table]:
+    """The cache rows of one chunk, as the embed's mapper hands them over (storage.cache.row_schema)."""
+    episodes = [f"ep_{i:07d}" for i in range(start, start + m)]
+    frame_key = {"dataset": [DATASET] * m, "episode_id": episodes, "step_index": np.full(m, 49, np.int32),
+                 "camera": [CAMERA] * m}
+    per_box = {k: np.repeat(np.asarray(v, dtype=object if k != "step_index" else np.int32), BOXES)
+               for k, v in frame_key.items()}
+    ranks = np.tile(np.arange(BOXES, dtype=np.int32), m)
+    boxes = pa.table({
+        **{k: pa.array(v) for k, v in per_box.items()},
+        "detector_key": pa.array([detector_key] * (m * BOXES)), "rank": ranks, "patch_index": ranks,
+        "box_cxcywh": vectors(np.tile(np.float32([[0.5, 0.5, 0.2, 0.2]]), (m * BOXES, 1))),
+        "box_xyxy": vectors(np.tile(np.float32([[34, 34, 50, 50]]), (m * BOXES, 1))),
+        "objectness": pa.nulls(m * BOXES, pa.float32()),
+        "logit_shift": arrays["shift"], "logit_scale": arrays["scale"], "class_embed": vectors(arrays["class_embed"]),
+    })
+    crops = pa.table({
+        **{k: pa.array(v) for k, v in per_box.items()},
+        "detector_key": pa.array([detector_key] * (m * CROPS)), "rank": ranks,
+        "clip_key": pa.array([clip_key] * (m * CROPS)),
+        "crop_xyxy": vectors(np.tile(np.int32([[34, 34, 50, 50]]), (m * CROPS, 1))),
+        "image_embed": vectors(arrays["crop_embed"]),
+    })
+    frames = pa.table({**{k: pa.array(v) for k, v in frame_key.items()},
+                       "clip_key": pa.array([clip_key] * m), "image_embed": vectors(arrays["frame_embed"])})
+    return {"boxes": boxes, "crops": crops, "frame_embeds": frames}
+
+
+def commit(warehouse: Warehouse, tables: dict[str, pa.Table], vector_dtype: str) -> float:
+    """One embed commit through the project's writer path: open, insert, close; its seconds."""
     began = time.perf_counter()
-    logits = ((arrays["class_embed"] @ q + arrays["shift"]) * arrays["scale"]).reshape(-1, BOXES)
-    best = logits.argmax(axis=1)
-    frames = np.arange(len(best))
-    chosen = arrays["crop_embed"].reshape(-1, CROPS, DIM)[frames, best]
-    margin = chosen @ (s - f)
-    detected = 1 / (1 + np.exp(-logits[frames, best].astype(np.float64))) >= threshold
-    retrieved = detected & (margin > 0)
-    return time.perf_counter() - began, retrieved
+    with db.write(warehouse) as con, db.transaction(con):
+        for name, table in tables.items():
+            cache.insert_rows(con, warehouse.root, name, table, vector_dtype)
+    return time.perf_counter() - began
+
+
+def build_cache(warehouse: Warehouse, n: int, detector_key: str, clip_key: str, vector_dtype: str, seed: int = 0) -> None:
+    for start in range(0, n, CHUNK):
+        m = min(CHUNK, n - start)
+        commit(warehouse, chunk_rows(chunk_arrays(seed, start, m), start, m, detector_key, clip_key), vector_dtype)
+    with db.write(warehouse) as con:
+        con.execute("CHECKPOINT")
+
+
+def commit_latency(warehouse: Warehouse, n: int, detector_key: str, clip_key: str, vector_dtype: str) -> float:
+    """Median seconds of 5 embed-sized commits of new frames into a cache of n frames."""
+    seconds = []
+    for i in range(5):
+        start = n + i * COMMIT_FRAMES
+        arrays = chunk_arrays(1, start, COMMIT_FRAMES)
+        seconds.append(commit(warehouse, chunk_rows(arrays, start, COMMIT_FRAMES, detector_key, clip_key), vector_dtype))
+    return statistics.median(seconds)
+
+
+def numpy_floor(n: int, q: np.ndarray, s: np.ndarray, f: np.ndarray, threshold: float, seed: int = 0) -> tuple[float, np.ndarray]:
+    """The floor's seconds (arithmetic only, chunk by chunk) and its decisions per frame."""
+    seconds, decisions = 0.0, []
+    for start in range(0, n, CHUNK):
+        m = min(CHUNK, n - start)
+        arrays = chunk_arrays(seed, start, m)
+        began = time.perf_counter()
+        logits = ((arrays["class_embed"] @ q + arrays["shift"]) * arrays["scale"]).reshape(-1, BOXES)
+        best = logits.argmax(axis=1)
+        frames = np.arange(len(best))
+        chosen = arrays["crop_embed"].reshape(-1, CROPS, DIM)[frames, best]
+        margin = chosen @ (s - f)
+        detected = 1 / (1 + np.exp(-logits[frames, best].astype(np.float64))) >= threshold
+        decisions.append(detected & (margin > 0))
+        seconds += time.perf_counter() - began
+    return seconds, np.concatenate(decisions)
 
 
 class PeakRSS:
@@ -162,105 +192,86 @@ def naive_seconds_per_frame() -> tuple[float, str]:
     return RECORDED_NAIVE_SECONDS_PER_FRAME, "bench/README.md figures (OWL-ViT B/32 0.57 frames/s + CLIP 6.5 crops/s, fp32)"
 
 
-def retrieve_on_own_connection(warehouse: Warehouse, name: str, detector, clip, old_open: bool) -> float:
-    """What `zsbr retrieve` pays in its own process: open the database, retrieve a new task (its
-    text encoders run too), close; the seconds from opening to closed. `old_open`: the open
-    before the warehouse was shared (every open recreated every view); else today's `db.write`."""
-    task = Task(name, (f"a wooden peg {name}",), (f"a wooden square nut on wooden rod {name}",),
-                (f"a wooden rod {name}",), "bench", "bench", threshold=0.1)
-    with db.write(warehouse) as con:
-        add_task(con, task)
-    began = time.perf_counter()
-    if old_open:
-        con = duckdb.connect(str(warehouse.db_path))
-        db.create_objects(con, warehouse)
-    else:
-        con = db.open_writer(warehouse)
-    try:
-        retrieve(con, task, RetrieveConfig(task.name, DATASET), detector, clip)
-    finally:
-        con.close()
-    return time.perf_counter() - began
+def disk_bytes(root: Path) -> int:
+    return sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file())
 
 
-def bench_size(n: int, detector, clip, repeat: int) -> dict:
-    with tempfile.TemporaryDirectory(prefix="zsbr_bench_retrieve_") as tmp:
+def new_task(con, name: str) -> Task:
+    """A task no cache row has seen: its prompts are new, so the text encoders run."""
+    task = Task(name, (f"wooden peg {name}",), (f"wooden square nut on wooden rod {name}",), (f"wooden rod {name}",),
+                "bench", "bench", threshold=0.1)
+    add_task(con, task)
+    return task
+
+
+def decisions(con, task: str, n: int) -> np.ndarray:
+    """The written decisions of a task in frame order (episode ids are numbered in frame order)."""
+    written = con.sql("SELECT episode_id, retrieved FROM retrievals WHERE task = $t ORDER BY episode_id",
+                      params={"t": task}).to_arrow_table()
+    assert written.num_rows == n, (written.num_rows, n)
+    return written["retrieved"].to_numpy(zero_copy_only=False)
+
+
+def bench_size(n: int, detector, clip, repeat: int, vector_dtype: str, work_dir: str | None) -> dict:
+    with tempfile.TemporaryDirectory(prefix="zsbr_bench_retrieve_", dir=work_dir) as tmp:
         warehouse = Warehouse(tmp)
         began = time.perf_counter()
-        arrays = build_cache(warehouse, n, detector.model_key, clip.model_key)
+        build_cache(warehouse, n, detector.model_key, clip.model_key, vector_dtype)
         build_seconds = time.perf_counter() - began
-        con = db.connect(warehouse)
-        try:
-            runs = []
-            for i in range(repeat):
-                # A new task every time: its prompts are new, so the text encoders run.
-                task = Task(f"bench_{i}", (f"wooden peg {i}",), (f"wooden square nut on wooden rod {i}",),
-                            (f"wooden rod {i}",), "bench", "bench", threshold=0.1)
-                add_task(con, task)
+        bytes_on_disk = disk_bytes(warehouse.root)
+        runs, written = [], {}
+        for i in range(repeat):
+            with db.write(warehouse) as con:
+                task = new_task(con, f"bench_{i}")
                 with PeakRSS() as memory:
                     summary = retrieve(con, task, RetrieveConfig(task.name, DATASET), detector, clip)
                 q, s, f = (np.float32(con.execute(
                     "SELECT embed FROM task_prompt_embeds WHERE task = $t AND role = $r", {"t": task.name, "r": role}
                 ).fetchall()[0][0]) for role in ("detect", "success", "failure"))
-                floor, retrieved = numpy_floor(arrays, q, s, f, task.threshold)
-                written = dict(con.execute(
-                    "SELECT episode_id, retrieved FROM retrievals WHERE task = $t", {"t": task.name}
-                ).fetchall())
-                agree = np.mean([written[f"ep_{j:07d}"] == bool(r) for j, r in enumerate(retrieved)])
-                con.close()
-                old_open = retrieve_on_own_connection(warehouse, f"old_{i}", detector, clip, old_open=True)
-                own_connection = retrieve_on_own_connection(warehouse, f"own_{i}", detector, clip, old_open=False)
-                con = db.connect(warehouse)
-                runs.append({
-                    "end_to_end_seconds": summary.seconds["total"], "sql_seconds": summary.seconds["sql"],
-                    "write_seconds": summary.seconds["write"], "text_encode_seconds": summary.seconds["prompts"],
-                    "own_connection_seconds": own_connection, "old_open_seconds": old_open,
-                    "floor_seconds": floor, "peak_added_mb": memory.added_mb, "retrieved": summary.count_retrieved,
-                    "decisions_agreeing_with_floor": float(agree),
-                })
-            # The root of the gap: one inner product per box, in DuckDB and in numpy.
-            t0 = time.perf_counter()
-            con.execute("SELECT sum(list_inner_product(class_embed, $q::FLOAT[])) FROM boxes", {"q": q.tolist()}).fetchall()
-            t1 = time.perf_counter()
-            float((arrays["class_embed"] @ q).sum())
-            t2 = time.perf_counter()
-        finally:
-            con.close()
-    best = min(runs, key=lambda r: r["end_to_end_seconds"])  # the fastest run, whole
-    own = min(r["own_connection_seconds"] for r in runs)
-    old_open = min(r["old_open_seconds"] for r in runs)
+                written[task.name] = decisions(con, task.name, n)
+            floor, expected = numpy_floor(n, q, s, f, task.threshold)
+            seconds = summary.seconds
+            runs.append({
+                "end_to_end_seconds": seconds["total"], "text_encode_seconds": seconds["prompts"],
+                "without_text_encoders_seconds": seconds["total"] - seconds["prompts"],
+                "scores_seconds": seconds["scores"], "sql_seconds": seconds["sql"], "write_seconds": seconds["write"],
+                "floor_seconds": floor, "peak_added_mb": memory.added_mb, "retrieved": summary.count_retrieved,
+                "decisions_agreeing_with_floor": float(np.mean(written[task.name] == expected)),
+            })
+        latency = commit_latency(warehouse, n, detector.model_key, clip.model_key, vector_dtype)
+    best = min(runs, key=lambda r: r["without_text_encoders_seconds"])  # the fastest run, whole
     floor = min(r["floor_seconds"] for r in runs)
     return {
-        "frames": n, "vectors": n * (BOXES + CROPS + 1), "build_seconds": build_seconds, "runs": runs,
-        "best": best, "floor_seconds": floor, "own_connection_seconds": own, "old_open_seconds": old_open,
+        "frames": n, "vector_dtype": vector_dtype, "vectors": n * (BOXES + CROPS + 1), "build_seconds": build_seconds,
+        "runs": runs, "best": best, "floor_seconds": floor,
         "end_to_end_over_floor": best["end_to_end_seconds"] / floor,
-        "sql_and_write_over_floor": (best["sql_seconds"] + best["write_seconds"]) / floor,
+        "without_text_encoders_over_floor": best["without_text_encoders_seconds"] / floor,
         "peak_added_mb": max(r["peak_added_mb"] for r in runs),
         "decisions_agreeing_with_floor": min(r["decisions_agreeing_with_floor"] for r in runs),
-        "box_inner_products_seconds": {"duckdb": t1 - t0, "numpy": t2 - t1},
+        "bytes_on_disk": bytes_on_disk, "bytes_per_frame": bytes_on_disk / n,
+        "commit_seconds": latency, "decisions": written,
     }
 
 
 def report(results: list[dict], naive_per_frame: float, naive_source: str) -> str:
     rows = [
+        ("vector storage", lambda r: r["vector_dtype"]),
         ("end to end, new task (s)", lambda r: f"{r['best']['end_to_end_seconds']:.3f}"),
-        # Side by side, same run, what `zsbr retrieve` pays in its own process (open to closed):
-        # before the warehouse was shared (each open recreated every view) and now (db.write).
-        ("  CLI before: open + views + close (s)", lambda r: f"{r['old_open_seconds']:.3f}"),
-        ("  CLI now: db.write, retrieve, close (s)", lambda r: f"{r['own_connection_seconds']:.3f}"),
-        ("  CLI now / before", lambda r: f"{r['own_connection_seconds'] / r['old_open_seconds']:.2f}"),
         ("  text encoders, 3 prompts (s)", lambda r: f"{r['best']['text_encode_seconds']:.3f}"),
-        ("  SQL views (s)", lambda r: f"{r['best']['sql_seconds']:.3f}"),
-        ("  write retrievals (s)", lambda r: f"{r['best']['write_seconds']:.3f}"),
+        ("  less the text encoders (s)", lambda r: f"{r['best']['without_text_encoders_seconds']:.3f}"),
+        ("    scoring kernel (s)", lambda r: f"{r['best']['scores_seconds']:.3f}"),
+        ("    SQL views (s)", lambda r: f"{r['best']['sql_seconds']:.3f}"),
+        ("    write retrievals (s)", lambda r: f"{r['best']['write_seconds']:.3f}"),
         ("numpy floor (s)", lambda r: f"{r['floor_seconds']:.3f}"),
-        ("end to end / floor (goal <= 3)", lambda r: f"{r['end_to_end_over_floor']:.1f}"),
-        ("SQL + write / floor", lambda r: f"{r['sql_and_write_over_floor']:.1f}"),
-        ("end to end per 1k frames (ms)", lambda r: f"{1000 * r['best']['end_to_end_seconds'] / r['frames'] * 1000:.1f}"),
-        # A lower bound of the SQL views: they compute at least these inner products.
-        ("box inner products alone, DuckDB (s)", lambda r: f"{r['box_inner_products_seconds']['duckdb']:.3f}"),
-        ("box inner products: DuckDB / numpy", lambda r: f"{r['box_inner_products_seconds']['duckdb'] / r['box_inner_products_seconds']['numpy']:.1f}"),
-        ("peak memory added (MB)", lambda r: f"{r['peak_added_mb']:.0f}"),
+        ("less text encoders / floor (goal <= 3)", lambda r: f"{r['without_text_encoders_over_floor']:.1f}"),
+        ("end to end / floor", lambda r: f"{r['end_to_end_over_floor']:.1f}"),
+        ("peak memory added (MB, goal <= 1024)", lambda r: f"{r['peak_added_mb']:.0f}"),
         ("decisions equal to the floor's", lambda r: f"{r['decisions_agreeing_with_floor']:.4f}"),
+        ("decisions changed vs fp32", lambda r: "-" if r.get("changed_vs_fp32") is None else f"{r['changed_vs_fp32']:.5f}"),
+        ("cache on disk (GB)", lambda r: f"{r['bytes_on_disk'] / 1e9:.2f}"),
+        ("cache bytes per frame (KB)", lambda r: f"{r['bytes_per_frame'] / 1e3:.1f}"),
+        ("embed commit, 256 frames (s)", lambda r: f"{r['commit_seconds']:.3f}"),
+        ("cache build (s)", lambda r: f"{r['build_seconds']:.0f}"),
         ("naive path, estimated (s)", lambda r: f"{naive_per_frame * r['frames']:.0f}"),
     ]
     lines = format_columns([("frames", lambda r: f"{r['frames']:,}"), *rows], results)
@@ -268,14 +279,39 @@ def report(results: list[dict], naive_per_frame: float, naive_source: str) -> st
     return "\n".join(lines)
 
 
+def figures(sizes: list[int]) -> list:
+    """The figures --baseline compares (bench/baseline.py); older revisions' JSON has the same keys."""
+    def at(n, get):
+        def value(result):
+            found = [r for r in result["results"] if r["frames"] == n and r.get("vector_dtype", "fp32") == "fp32"]
+            return get(found[0]) if found else None
+        return value
+
+    return [row for n in sizes for row in (
+        (f"{n:,}: end to end (s)", at(n, lambda r: r["best"]["end_to_end_seconds"]), "{:.3f}"),
+        (f"{n:,}: less text encoders (s)",
+         at(n, lambda r: r["best"]["end_to_end_seconds"] - r["best"]["text_encode_seconds"]), "{:.3f}"),
+        (f"{n:,}: numpy floor (s)", at(n, lambda r: r["floor_seconds"]), "{:.3f}"),
+        (f"{n:,}: peak memory added (MB)", at(n, lambda r: r["peak_added_mb"]), "{:.0f}"),
+        (f"{n:,}: decisions equal to floor", at(n, lambda r: r["decisions_agreeing_with_floor"]), "{:.4f}"),
+    )]
+
+
 @entry_point("bench/retrieve")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", default="10000,30000,100000", help="cache sizes, comma-separated")
+    parser.add_argument("--frames", default="10000,100000,300000", help="cache sizes, comma-separated")
     parser.add_argument("--repeat", type=int, default=3, help="new tasks timed per size (best reported)")
+    parser.add_argument("--vector-dtype", default="fp32", help="storage dtypes, comma-separated: fp32,fp16")
+    parser.add_argument("--work-dir", default=None, help="where the caches are built (default: the system temp dir)")
     parser.add_argument("--models", default=str(OUT / "models" / "base"),
                         help="directory of default-size random models (written there if absent)")
+    add_baseline_argument(parser)
     args = parser.parse_args(argv)
+    sizes = [int(x) for x in args.frames.split(",")]
+    if args.baseline:
+        return compare(__file__, sys.argv[1:] if argv is None else argv, args.baseline, figures(sizes),
+                       rounds=args.baseline_rounds, output="bench/out/retrieve.json")
     from zsbr.models import load_clip, load_detector
     from zsbr.models.tiny import write_random_models
 
@@ -286,9 +322,17 @@ def main(argv: list[str] | None = None) -> int:
     naive_per_frame, naive_source = naive_seconds_per_frame()
     load_at_start = os.getloadavg()
     results = []
-    for n in (int(x) for x in args.frames.split(",")):
-        results.append(bench_size(n, detector, clip, args.repeat))
-        print(f"{n} frames done: {results[-1]['best']}", flush=True)
+    for n in sizes:
+        reference = None
+        for vector_dtype in args.vector_dtype.split(","):
+            result = bench_size(n, detector, clip, args.repeat, vector_dtype, args.work_dir)
+            written = result.pop("decisions")
+            if vector_dtype == "fp32":
+                reference = written
+            elif reference is not None:
+                result["changed_vs_fp32"] = float(np.mean([np.mean(written[t] != reference[t]) for t in written]))
+            results.append(result)
+            print(f"{n} frames ({vector_dtype}) done: {result['best']}", flush=True)
     text = report(results, naive_per_frame, naive_source)
     load = os.getloadavg()
     print("\nSPEED ONLY: random-weight text encoders and synthetic vectors; no score means anything.")

@@ -89,7 +89,7 @@ def _similarities(vector_file: vectors.VectorFile, ids: np.ndarray, directions: 
     present = present[np.argsort(ids[present], kind="stable")]  # each batch reads one stretch of the file
     for start in range(0, len(present), BATCH_ROWS):
         at = present[start: start + BATCH_ROWS]
-        out[at] = vector_file.rows(ids[at]) @ directions
+        out[at] = vector_file.dot(ids[at], directions)
     return out
 
 
@@ -101,7 +101,7 @@ def _box_logits(con, root, params: dict, query: np.ndarray) -> pa.Table:
         ids = batch.column("vector_id").to_numpy()
         shift = batch.column("logit_shift").to_numpy()
         scale = batch.column("logit_scale").to_numpy()
-        logit = (box_file.rows(ids) @ query + shift) * scale
+        logit = (box_file.dot(ids, query) + shift) * scale
         parts.append(pa.record_batch([batch.column("frame_id"), batch.column("rank"), pa.array(logit, pa.float32())],
                                      names=["frame_id", "rank", "logit"]))
     schema = pa.schema([("frame_id", pa.int64()), ("rank", pa.int32()), ("logit", pa.float32())])

@@ -34,6 +34,7 @@ DEFAULT_DTYPE = "fp32"
 # Which model's key names a cache table's vector file.
 MODEL_COLUMN = {"boxes": "detector_key", "crops": "clip_key", "frame_embeds": "clip_key"}
 VECTOR_COLUMN = {"boxes": "class_embed", "crops": "image_embed", "frame_embeds": "image_embed"}
+_WIDEN_ROWS = 4096  # fp16 rows widened to float32 at a time
 _APPEND_LOCK = threading.Lock()  # appends of one process's threads (processes: DuckDB's write lock)
 
 
@@ -131,9 +132,19 @@ class VectorFile:
         return f"VectorFile({str(self.path)!r}, {self.count} x {self.dim} {self.dtype})"
 
     def rows(self, ids) -> np.ndarray:
+        """The vectors `ids` as a float32 [len(ids), dim] copy."""
+        return self.dot(ids, None)
+
+    def dot(self, ids, matrix: np.ndarray | None) -> np.ndarray:
+        """float32 `vectors[ids] @ matrix` (matrix [dim, k] or [dim]; None: the vectors themselves).
+
+        A run of consecutive ids (a scan's usual batch) is multiplied where it lies in the map,
+        with no copy; other ids are gathered once; fp16 rows are widened a slice at a time.
+        """
         ids = np.asarray(ids, dtype=np.int64)
+        width = () if matrix is None else np.shape(matrix)[1:]
         if not len(ids):
-            return np.zeros((0, self.dim), np.float32)
+            return np.zeros((0, *((self.dim,) if matrix is None else width)), np.float32)
         low, high = int(ids.min()), int(ids.max())
         if low < 0 or high >= self.count:
             raise ZsbrError(f"{self.path}: vector ids {low}..{high} outside the {self.count} committed")
@@ -141,11 +152,24 @@ class VectorFile:
         start = low * row_bytes
         offset = start - start % mmap.ALLOCATIONGRANULARITY
         length = (high + 1) * row_bytes - offset
-        with open(self.path, "rb") as file, mmap.mmap(file.fileno(), length, offset=offset, access=mmap.ACCESS_READ) as span:
-            flat = np.frombuffer(span, dtype=self.dtype, count=(high + 1 - low) * self.dim, offset=start - offset)
-            out = flat.reshape(-1, self.dim)[ids - low].astype(np.float32, copy=True)
-            del flat
+        consecutive = high - low + 1 == len(ids) and bool(np.all(np.diff(ids) == 1))
+        with open(self.path, "rb") as file:
+            span = mmap.mmap(file.fileno(), length, offset=offset, access=mmap.ACCESS_READ)
+            try:
+                mapped = np.frombuffer(span, dtype=self.dtype, count=(high + 1 - low) * self.dim, offset=start - offset)
+                block = mapped.reshape(-1, self.dim)
+                block = block if consecutive else block[ids - low]
+                out = self._product(block, matrix)
+                del mapped, block
+            finally:
+                span.close()
         return out
+
+    def _product(self, block: np.ndarray, matrix: np.ndarray | None) -> np.ndarray:
+        if self.dtype == np.float32:
+            return np.array(block, dtype=np.float32) if matrix is None else block @ matrix
+        parts = [block[i: i + _WIDEN_ROWS].astype(np.float32) for i in range(0, len(block), _WIDEN_ROWS)]
+        return np.concatenate(parts if matrix is None else [part @ matrix for part in parts])
 
 
 def open_file(con, root: Path | None, table: str, model_key: str) -> VectorFile:
