@@ -20,7 +20,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from zsbr.errors import ZsbrError
 from zsbr.storage import db, vectors
@@ -32,26 +31,14 @@ SELECT frame_id, rank, vector_id, logit_shift, logit_scale FROM boxes
 WHERE dataset = $dataset AND camera = $camera AND detector_key = $detector_key
 """
 
-# The best box per frame, its crop's vector and (where the task scores whole frames) the frame's.
-_BEST = """
-WITH best AS (
-    SELECT frame_id, arg_max(rank, logit) AS rank, max(logit) AS logit, count(*)::INTEGER AS count_candidates
-    FROM zsbr_box_logits
-    GROUP BY frame_id
-),
-cached_crops AS (
-    SELECT frame_id, rank, vector_id FROM crops
-    WHERE dataset = $dataset AND camera = $camera AND detector_key = $detector_key AND clip_key = $clip_key
-),
-cached_frames AS (
-    SELECT frame_id, vector_id FROM frame_embeds
-    WHERE $whole AND dataset = $dataset AND camera = $camera AND clip_key = $clip_key
-)
-SELECT best.frame_id, best.rank, best.logit, best.count_candidates,
-    cached_crops.vector_id AS crop_vector_id, cached_frames.vector_id AS frame_vector_id
-FROM best
-LEFT JOIN cached_crops ON cached_crops.frame_id = best.frame_id AND cached_crops.rank = best.rank
-LEFT JOIN cached_frames ON cached_frames.frame_id = best.frame_id
+_CROPS = """
+SELECT frame_id, rank, vector_id FROM crops
+WHERE dataset = $dataset AND camera = $camera AND detector_key = $detector_key AND clip_key = $clip_key
+"""
+
+_FRAME_EMBEDS = """
+SELECT frame_id, 0 AS rank, vector_id FROM frame_embeds
+WHERE dataset = $dataset AND camera = $camera AND clip_key = $clip_key
 """
 
 _COLUMNS = ("frame_id", "rank", "logit", "count_candidates", "crop_sim_success", "crop_sim_failure", "crop_margin",
@@ -93,19 +80,54 @@ def _similarities(vector_file: vectors.VectorFile, ids: np.ndarray, directions: 
     return out
 
 
-def _box_logits(con, root, params: dict, query: np.ndarray) -> pa.Table:
+def _box_logits(con, root, params: dict, query: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(frame_id, rank, logit) of every cached candidate box, streamed in batches."""
     box_file = vectors.open_file(con, root, "boxes", params["detector_key"])
-    parts = []
+    frames, ranks, logits = [], [], []
     for batch in con.sql(_BOXES, params=params).to_arrow_reader(BATCH_ROWS):
         ids = batch.column("vector_id").to_numpy()
         shift = batch.column("logit_shift").to_numpy()
         scale = batch.column("logit_scale").to_numpy()
-        logit = (box_file.dot(ids, query) + shift) * scale
-        parts.append(pa.record_batch([batch.column("frame_id"), batch.column("rank"), pa.array(logit, pa.float32())],
-                                     names=["frame_id", "rank", "logit"]))
-    schema = pa.schema([("frame_id", pa.int64()), ("rank", pa.int32()), ("logit", pa.float32())])
-    return pa.Table.from_batches(parts, schema=schema)
+        logits.append((box_file.dot(ids, query) + shift) * scale)
+        frames.append(batch.column("frame_id").to_numpy())
+        ranks.append(batch.column("rank").to_numpy())
+    if not frames:
+        return np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32)
+    return np.concatenate(frames), np.concatenate(ranks), np.concatenate(logits).astype(np.float32)
+
+
+def best_boxes(frame_id: np.ndarray, rank: np.ndarray, logit: np.ndarray):
+    """Per frame: its id, the rank of its best box (the first of equal logits), that logit, and
+    its count of candidates. Boxes arrive grouped by frame (a frame's boxes are committed
+    together, frame ids in commit order); anything else is sorted first."""
+    if len(frame_id) > 1 and not bool(np.all(frame_id[1:] >= frame_id[:-1])):
+        order = np.argsort(frame_id, kind="stable")
+        frame_id, rank, logit = frame_id[order], rank[order], logit[order]
+    if not len(frame_id):
+        return frame_id, rank, logit, np.zeros(0, np.int32)
+    starts = np.flatnonzero(np.r_[True, frame_id[1:] != frame_id[:-1]])
+    best = np.maximum.reduceat(logit, starts)
+    counts = np.diff(np.r_[starts, len(frame_id)])
+    at_best = np.flatnonzero(logit == np.repeat(best, counts))
+    group = np.searchsorted(starts, at_best, side="right") - 1
+    first = at_best[np.r_[True, group[1:] != group[:-1]]]
+    if len(first) != len(starts):
+        raise ZsbrError("a cached box has a logit that is not a number: the cache is damaged (zsbr check)")
+    return frame_id[starts], rank[first], best, counts.astype(np.int32)
+
+
+def lookup(cached: dict, frame_id: np.ndarray, rank: np.ndarray) -> np.ndarray:
+    """The vector_id of the cached row (frame_id, rank) for each pair asked; -1 where none is."""
+    if not len(cached["frame_id"]) or not len(frame_id):
+        return np.full(len(frame_id), -1, np.int64)
+    width = int(max(cached["rank"].max(), rank.max())) + 1
+    keys = cached["frame_id"].astype(np.int64) * width + cached["rank"]
+    order = np.argsort(keys, kind="stable") if not bool(np.all(keys[1:] >= keys[:-1])) else None
+    keys = keys if order is None else keys[order]
+    ids = cached["vector_id"] if order is None else cached["vector_id"][order]
+    wanted = frame_id.astype(np.int64) * width + rank
+    at = np.minimum(np.searchsorted(keys, wanted), len(keys) - 1)
+    return np.where(keys[at] == wanted, ids[at], -1)
 
 
 def score_task(con, task: str, dataset: str, camera: str, detector_key: str, clip_key: str) -> ScoredFrames:
@@ -121,23 +143,19 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
     crop, no_detection_rule = settings[0]
     query, directions = task_queries(con, task, detector_key, clip_key)
     params = {"dataset": dataset, "camera": camera, "detector_key": detector_key}
-    logits = _box_logits(con, root, params, query)
-    con.register("zsbr_box_logits", logits)
-    try:
-        whole = crop == "whole" or no_detection_rule == "whole_image"
-        best = con.sql(_BEST, params={**params, "clip_key": clip_key, "whole": whole}).to_arrow_table()
-    finally:
-        con.unregister("zsbr_box_logits")
-    crop_ids = pc.fill_null(best["crop_vector_id"], -1).to_numpy()
+    box_frames, box_ranks, box_logits = _box_logits(con, root, params, query)
+    frame_ids, ranks, logits, counts = best_boxes(box_frames, box_ranks, box_logits)
+    params["clip_key"] = clip_key
+    crop_ids = lookup(con.sql(_CROPS, params=params).fetchnumpy(), frame_ids, ranks)
     crop_sims = _similarities(vectors.open_file(con, root, "crops", clip_key), crop_ids, directions)
-    if whole:
-        frame_ids = pc.fill_null(best["frame_vector_id"], -1).to_numpy()
-        frame_sims = _similarities(vectors.open_file(con, root, "frame_embeds", clip_key), frame_ids, directions)
+    if crop == "whole" or no_detection_rule == "whole_image":
+        whole = con.sql(_FRAME_EMBEDS, params={k: params[k] for k in ("dataset", "camera", "clip_key")}).fetchnumpy()
+        whole_ids = lookup(whole, frame_ids, np.zeros(len(frame_ids), np.int32))
+        frame_sims = _similarities(vectors.open_file(con, root, "frame_embeds", clip_key), whole_ids, directions)
     else:
-        frame_sims = np.full((best.num_rows, 3), np.nan, np.float32)
+        frame_sims = np.full((len(frame_ids), 3), np.nan, np.float32)
     scores = pa.table({
-        "frame_id": best["frame_id"], "rank": best["rank"], "logit": best["logit"],
-        "count_candidates": best["count_candidates"],
+        "frame_id": frame_ids, "rank": ranks, "logit": logits, "count_candidates": counts,
         **{f"crop_{name}": pa.array(crop_sims[:, i], from_pandas=True)
            for i, name in enumerate(("sim_success", "sim_failure", "margin"))},
         **{f"frame_{name}": pa.array(frame_sims[:, i], from_pandas=True)
@@ -159,7 +177,7 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
             """, keys)
     finally:
         con.unregister("zsbr_frame_scores")
-    return ScoredFrames(count_frames=best.num_rows, count_boxes=logits.num_rows)
+    return ScoredFrames(count_frames=len(frame_ids), count_boxes=len(box_frames))
 
 
 def score_cached(con, task: str, dataset: str | None = None) -> int:
