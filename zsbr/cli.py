@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "zsbr.ingest.cli",
     "zsbr.sql_cli",
     "zsbr.warehouse_cli",
+    "zsbr.check_cli",
     "zsbr.sim.cli",
     "zsbr.models.cli",
     "zsbr.embed.cli",

@@ -1,7 +1,9 @@
 """What every command-line entry point does with errors: `zsbr`, the jobs/ scripts, the benchmarks.
 
 A ZsbrError (an error the user can fix) is one line on stderr and exit code 2; Ctrl-C is a line
-and 130. Anything else is a bug in zsbr: its traceback, then a line saying so, and exit code 1.
+and 130. So is a fault of the machine, wherever it surfaced (zsbr.storage.faults: a full disk,
+memory running out, a damaged database file): one line naming the file or limit and what to do,
+exit code 2. Anything else is a bug in zsbr: its traceback, then a line saying so, and exit code 1.
 """
 
 from __future__ import annotations
@@ -22,12 +24,16 @@ def entry_point(prog: str):
             try:
                 return int(main(*args, **kwargs) or 0)
             except ZsbrError as exc:
-                print(f"{prog}: error: {exc}", file=sys.stderr)
+                print(f"{prog}: error: {_fault(exc) or exc}", file=sys.stderr)
                 return 2
             except KeyboardInterrupt:
                 print(f"{prog}: interrupted; the warehouse is unchanged by the unfinished step", file=sys.stderr)
                 return 130
-            except Exception:
+            except Exception as exc:
+                fault = _fault(exc)
+                if fault:
+                    print(f"{prog}: error: {fault}", file=sys.stderr)
+                    return 2
                 traceback.print_exc()
                 print(f"{prog}: internal error: a bug in zsbr, not a problem with your input or files; "
                       "please report it with the traceback above", file=sys.stderr)
@@ -36,3 +42,13 @@ def entry_point(prog: str):
         return run
 
     return decorate
+
+
+def _fault(exc: BaseException) -> str | None:
+    """The one line for a full disk, exhausted memory or a damaged database in `exc`'s chain."""
+    try:
+        from zsbr.storage import faults
+
+        return faults.explain(exc)
+    except Exception:  # reading the error must never hide it: the usual report follows
+        return None

@@ -121,12 +121,15 @@ def _updates(statements) -> list[str]:
 def _show(relation, args) -> int:
     if relation is None:  # a statement without a result (CREATE, SET, ...)
         return 0
-    if args.format == "table":
-        relation.show(max_rows=args.max_rows, max_width=200)
-    elif args.format == "csv":
-        _write_csv(relation)
-    else:
-        _write_json(relation)
+    try:  # the query runs here, as its rows are read
+        if args.format == "table":
+            relation.show(max_rows=args.max_rows, max_width=200)
+        elif args.format == "csv":
+            _write_csv(relation)
+        else:
+            _write_json(relation)
+    except duckdb.Error as exc:
+        raise ZsbrError(f"query failed: {exc}") from exc
     return 0
 
 

@@ -6,14 +6,13 @@ yield `Episode`s; writer.py commits them atomically into the warehouse.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
 from tqdm import tqdm
 
-from zsbr.storage import db
+from zsbr.storage import check, db
 from zsbr.errors import ZsbrError
 from zsbr.ingest.writer import SourceWriter, source_id_for
 from zsbr.storage.warehouse import MANIFEST_FILE, READABLE_PARTITION_VERSIONS, Warehouse, check_identifier
@@ -107,10 +106,12 @@ def fingerprint(path: Path) -> dict:
 
 def _up_to_date(warehouse: Warehouse, config: IngestConfig, source: dict) -> IngestSummary | None:
     """The committed partition, if it was made from this very source with this config."""
-    manifest_path = warehouse.source_dir(config.dataset, source["source_id"]) / MANIFEST_FILE
-    if not manifest_path.is_file():
+    partition = warehouse.source_dir(config.dataset, source["source_id"])
+    if not (partition / MANIFEST_FILE).is_file():
         return None
-    manifest = json.loads(manifest_path.read_text())
+    manifest = check.read_manifest(partition)
+    if isinstance(manifest, str) or check.partition_problem(partition):  # damaged: ingest it again
+        return None
     # A field added to IngestConfig since the partition was written counts at its default.
     defaults = {f.name: f.default for f in fields(IngestConfig) if f.default is not MISSING}
     manifest["config"] = {**defaults, **manifest.get("config", {})}

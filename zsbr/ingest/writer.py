@@ -23,7 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from zsbr import __version__
-from zsbr.storage import schemas
+from zsbr.storage import check, schemas
 from zsbr.errors import ZsbrError
 from zsbr.ingest.episode import Episode, frames_table, steps_table
 from zsbr.storage.warehouse import (
@@ -294,8 +294,11 @@ class SourceWriter:
 
     def _check_collisions(self) -> None:
         """Episode keys are unique per dataset: another source must not hold the same ids."""
-        for other in self.warehouse.source_dirs(self.dataset):
-            if other.name == self.source["source_id"]:
+        others = [p for p in self.warehouse.source_dirs(self.dataset) if p.name != self.source["source_id"]]
+        damaged = check.damaged_partitions(others)
+        check.warn_left_out(self.warehouse, damaged)  # their ids are unknown until they are repaired
+        for other in others:
+            if other in damaged:
                 continue
             files = [str(path) for path in table_files(other, "episodes")]
             ids = set(pq.read_table(files, columns=["episode_id"]).column(0).to_pylist())

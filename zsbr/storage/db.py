@@ -184,6 +184,11 @@ def _open(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
         delay = min(delay * 2, 0.2)
 
 
+def open_read_only_file(path: Path) -> duckdb.DuckDBPyConnection:
+    """The database file alone, read-only, as stored (no views made): what `zsbr check` scans."""
+    return _open(path, read_only=True)
+
+
 def _memory() -> duckdb.DuckDBPyConnection:
     """An in-memory connection (it reads, never writes the warehouse)."""
     return _configure(duckdb.connect(), read_only=True)
