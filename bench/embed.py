@@ -36,7 +36,7 @@ import torch  # noqa: E402
 from bench.baseline import add_baseline_argument, compare  # noqa: E402
 from bench.columns import format_columns  # noqa: E402
 from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
-from zsbr.storage import db  # noqa: E402
+from zsbr.storage import db, vectors  # noqa: E402
 from zsbr.embed import EmbedConfig, fill_missing_crops, run_embed  # noqa: E402
 from zsbr.embed.mapper import crop_window  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
@@ -135,11 +135,23 @@ def per_task_seconds(con, warehouse, detector, clip, dataset: str, detector_path
 
 
 def cache_bytes(con, detector_key: str, clip_key: str) -> dict:
+    """Per cache table, the bytes of its rows of these models: the DuckDB rows as Arrow, plus
+    their vectors (held in the vector files since warehouse format 4, at the file's dtype)."""
     payload = {}
     for table, key, value in (("boxes", "detector_key", detector_key), ("crops", "clip_key", clip_key),
                               ("frame_embeds", "clip_key", clip_key)):
-        payload[table] = con.sql(f"SELECT * FROM {table} WHERE {key} = $k", params={"k": value}).to_arrow_table().nbytes
+        rows = con.sql(f"SELECT * FROM {table} WHERE {key} = $k", params={"k": value}).to_arrow_table()
+        stored = con.execute("SELECT dim, dtype FROM vector_files WHERE table_name = ? AND model_key = ?",
+                             [table, value]).fetchall()
+        vector_bytes = rows.num_rows * stored[0][0] * vectors.DTYPES[stored[0][1]].itemsize if stored else 0
+        payload[table] = rows.nbytes + vector_bytes
     return payload
+
+
+def storage_bytes(warehouse: Warehouse) -> int:
+    """The database file and the vector files together."""
+    files = [warehouse.db_path, *vectors.vectors_dir(warehouse.root).rglob("*.bin")]
+    return sum(path.stat().st_size for path in files if path.is_file())
 
 
 def bench_dtype(warehouse: Warehouse, dataset: str, detector_path: str, clip_path: str, dtype: str, n: int) -> dict:
@@ -147,6 +159,7 @@ def bench_dtype(warehouse: Warehouse, dataset: str, detector_path: str, clip_pat
     detector, clip = load_detector(detector_path, dtype), load_clip(clip_path, dtype)
     load_seconds = time.perf_counter() - loaded_at
     db_before = warehouse.db_path.stat().st_size
+    storage_before = storage_bytes(warehouse)
     config = EmbedConfig(dataset=dataset, detector=detector_path, clip=clip_path, dtype=dtype, batch_size=BATCH)
     summary = run_embed(warehouse, config, builder=lambda *_: (detector, clip), progress=False)
     assert summary.count_planned == n, summary
@@ -154,6 +167,7 @@ def bench_dtype(warehouse: Warehouse, dataset: str, detector_path: str, clip_pat
     try:
         con.execute("CHECKPOINT")
         db_growth = warehouse.db_path.stat().st_size - db_before
+        storage_growth = storage_bytes(warehouse) - storage_before
         images = frames_in(con, dataset)
         boxes = con.sql(
             "SELECT list(box_xyxy ORDER BY rank) FROM boxes WHERE detector_key = $k AND rank < 8 "
@@ -181,6 +195,7 @@ def bench_dtype(warehouse: Warehouse, dataset: str, detector_path: str, clip_pat
         "cache_payload_bytes_per_frame": {k: v / n for k, v in payload.items()},
         "cache_payload_bytes_per_frame_total": sum(payload.values()) / n,
         "duckdb_growth_bytes_per_frame": db_growth / n,
+        "storage_growth_bytes_per_frame": storage_growth / n,
     }
 
 
@@ -197,6 +212,7 @@ def report(results: list[dict]) -> str:
          lambda r: f"{r['zsbr_further_task']['prompts_and_fill_seconds']:.2f}, {r['zsbr_further_task']['crops_filled']}"),
         ("cache payload per frame (KB)", lambda r: f"{r['cache_payload_bytes_per_frame_total'] / 1024:.1f}"),
         ("DuckDB file growth per frame (KB, block-granular)", lambda r: f"{r['duckdb_growth_bytes_per_frame'] / 1024:.1f}"),
+        ("DuckDB + vector files growth per frame (KB)", lambda r: f"{r['storage_growth_bytes_per_frame'] / 1024:.1f}"),
     ]
     header = [("", lambda r: r["dtype"]), ("frames", lambda r: r["frames"])]
     return "\n".join(format_columns(header + rows, results))
@@ -223,6 +239,10 @@ def figures(dtypes: list[str]) -> list:
             (f"{d} zsbr, each further task (s)", of(d, "zsbr_further_task", "seconds"), "{:.3f}"),
             (f"{d} cache payload per frame (B)", of(d, "cache_payload_bytes_per_frame_total"), "{:.0f}"),
             (f"{d} DuckDB growth per frame (B)", of(d, "duckdb_growth_bytes_per_frame"), "{:.0f}"),
+            # Before warehouse format 4 the vectors were in the DuckDB file: its growth was the storage's.
+            (f"{d} storage growth per frame (B)", lambda out, d=d: (lambda r: r.get(
+                "storage_growth_bytes_per_frame", r["duckdb_growth_bytes_per_frame"]))(
+                next(r for r in out["results"] if r["dtype"] == d)), "{:.0f}"),
         ]
     return rows
 
