@@ -37,7 +37,7 @@ def test_without_write_every_change_is_refused_in_one_line(cached, statement, ca
     [
         ("DROP TABLE boxes", "drop boxes (96 rows)"),
         ("DELETE FROM crops WHERE rank = 0", "delete 3 of the 24 rows of crops"),
-        ("ALTER TABLE frame_embeds DROP COLUMN image_embed", "alter the columns of frame_embeds"),
+        ("ALTER TABLE frame_embeds DROP COLUMN vector_id", "alter the columns of frame_embeds"),
         ("UPDATE boxes SET objectness = 0", "update rows of boxes"),
         ("DELETE FROM retrievals; DELETE FROM models", "delete 2 of the 2 rows of models"),
     ],
