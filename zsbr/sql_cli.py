@@ -17,7 +17,7 @@ from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.storage.warehouse import Warehouse
 
-PROTECTED_TABLES = ("boxes", "crops", "frame_embeds", "models", "embed_runs")
+PROTECTED_TABLES = ("boxes", "crops", "frame_embeds", "frame_keys", "vector_files", "models", "embed_runs")
 WRITING = {
     getattr(duckdb.StatementType, name)
     for name in ("INSERT", "UPDATE", "DELETE", "MERGE_INTO", "CREATE", "CREATE_FUNC", "DROP", "ALTER", "VACUUM")
