@@ -153,12 +153,10 @@ def episode_scores(con, task: str, dataset: str, detector_key: str, clip_key: st
 
 def write_retrievals(con, scores: pa.Table, task: Task, dataset: str) -> int:
     """Make the task's rows for the dataset equal `scores` (task_episode_scores rows) and record
-    the task that decided them, in one transaction: a first retrieval inserts them; a later one
-    upserts every row, then deletes the rows of episodes no longer scored.
+    the task that decided them, in one transaction: the old rows go, the new ones come.
 
-    (An upsert keeps the primary-key index as it is, where deleting and re-inserting every row
-    pays DuckDB's index maintenance row by row; a first write skips the conflict checks. The
-    figures: bench/README.md.)
+    (retrievals has no key index: inserting a million rows through one cost seconds, and the
+    replacement of a (task, dataset) whole keeps its rows unique. bench/README.md.)
     """
     now = pa.scalar(datetime.now(timezone.utc), pa.timestamp("us", tz="UTC"))
     decided = [name for name in schemas.load("retrievals").names if name != "computed_at"]
@@ -168,25 +166,9 @@ def write_retrievals(con, scores: pa.Table, task: Task, dataset: str) -> int:
     with transaction(con):
         insert(con, "retrieval_tasks", [decided_by], "ON CONFLICT DO UPDATE SET definition = excluded.definition, "
                "computed_at = excluded.computed_at")
-        count_existing = con.execute(
-            "SELECT count(*) FROM retrievals WHERE task = $task AND dataset = $dataset",
-            {"task": task.name, "dataset": dataset},
-        ).fetchall()[0][0]
-        if not count_existing:
-            return insert(con, "retrievals", rows)
-        columns = [c for c in rows.column_names if c not in schemas.load("retrievals").key]
-        updates = ", ".join(f'"{c}" = excluded."{c}"' for c in columns)
-        written = insert(con, "retrievals", rows, f"ON CONFLICT DO UPDATE SET {updates}")
-        con.register("zsbr_scored_episodes", rows.select(["episode_id"]))
-        try:
-            con.execute(
-                "DELETE FROM retrievals WHERE task = $task AND dataset = $dataset "
-                "AND episode_id NOT IN (SELECT episode_id FROM zsbr_scored_episodes)",
-                {"task": task.name, "dataset": dataset},
-            )
-        finally:
-            con.unregister("zsbr_scored_episodes")
-    return written
+        con.execute("DELETE FROM retrievals WHERE task = $task AND dataset = $dataset",
+                    {"task": task.name, "dataset": dataset})
+        return insert(con, "retrievals", rows)
 
 
 def retrieve(con, task: Task, config: RetrieveConfig, detector, clip) -> RetrievalSummary:

@@ -13,7 +13,7 @@ every format below FORMAT_VERSION has its step). The formats:
 - 3: from 7e270ad: tasks rows carry their parsed score aggregation (aggregate, last_n), retrievals
   rows name the frame and box each decision shows, retrieval_tasks records the task that decided.
 - 4: the cache's vectors in files under vectors/ (vector_files), cache rows with vector_id and an
-  integer frame_id (frame_keys), no primary-key indexes on the cache tables, frame_scores.
+  integer frame_id (frame_keys), no primary-key indexes on the cache tables and retrievals, frame_scores.
 
 Every step is frozen code, written for its format: it runs the CREATE TABLE statements of the
 tables as they were at that format (FORMAT_TABLES, from schemas/*.json at the commits above) and
@@ -311,6 +311,14 @@ FORMAT_TABLES[4] = {  # schemas/*.json at the commit that made format 4: vectors
             "dim" INTEGER NOT NULL, "dtype" VARCHAR NOT NULL, "count_vectors" BIGINT NOT NULL,
             PRIMARY KEY ("table_name", "model_key")
         )""",
+    "retrievals": """
+        CREATE TABLE IF NOT EXISTS "retrievals" (
+            "task" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL,
+            "margin" FLOAT, "detected" BOOLEAN NOT NULL, "retrieved" BOOLEAN NOT NULL,
+            "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL, "camera" VARCHAR,
+            "step_index" INTEGER, "rank" INTEGER, "score" FLOAT, "is_whole_image" BOOLEAN,
+            "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL
+        )""",
     "frame_scores": """
         CREATE TABLE IF NOT EXISTS "frame_scores" (
             "task" VARCHAR NOT NULL, "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL,
@@ -330,8 +338,8 @@ _BATCH_4 = 32_768
 def _migrate_3_to_4(con, warehouse) -> None:
     """Format 4: the cache's vectors move out of DuckDB into one append-only fp32 file per (table,
     model) under vectors/ (vector_files counts the committed rows); cache rows carry vector_id and
-    an integer frame_id (frame_keys); the cache tables lose their primary-key indexes; a task's
-    frame scores are stored in frame_scores (empty until its next retrieval).
+    an integer frame_id (frame_keys); the cache tables and retrievals lose their primary-key
+    indexes; a task's frame scores are stored in frame_scores (empty until its next retrieval).
 
     The files are written before the transaction commits: a failed or killed migration leaves
     bytes that no vector_files row counts, and the next attempt starts each file over."""
@@ -361,6 +369,10 @@ def _migrate_3_to_4(con, warehouse) -> None:
             """)
             con.unregister("zsbr_vector_ids")
         con.execute(f'DROP TABLE "{table}_format_3"')
+    con.execute('ALTER TABLE "retrievals" RENAME TO "retrievals_format_3"')
+    con.execute(FORMAT_TABLES[4]["retrievals"])
+    con.execute('INSERT INTO "retrievals" SELECT * FROM "retrievals_format_3"')
+    con.execute('DROP TABLE "retrievals_format_3"')
 
 
 def _columns(con, table: str) -> list[str]:
