@@ -7,6 +7,7 @@ from html.parser import HTMLParser
 from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.retrieve.prompts import embed_task_prompts
+from zsbr.retrieve.scoring import score_cached
 from zsbr.retrieve.tasks import Task, add_task
 
 
@@ -63,6 +64,7 @@ def test_the_report_shows_the_written_decision_after_the_task_changes(cached_war
     with db.write(cached_warehouse) as con:
         add_task(con, changed, replace=True)
         embed_task_prompts(con, changed, tiny["owlvit"], tiny["clip"])
+        score_cached(con, "peg")  # the views as the changed task scores the cache
         live = dict(con.execute(
             "SELECT episode_id, margin FROM task_episode_scores WHERE task = 'peg' AND dataset = 'demo' "
             "AND detector_key = $key", {"key": tiny["owlvit"].model_key}

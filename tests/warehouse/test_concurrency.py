@@ -151,7 +151,7 @@ def test_retrieve_while_another_dataset_embeds(ingested, tiny_models, tiny_confi
     assert embed.poll() is None, "the embed finished before the retrieval ran beside it"
     finish(embed)
     query = "SELECT episode_id, margin, detected, retrieved, detector_key, clip_key FROM retrievals ORDER BY ALL"
-    assert_rows_close(cached(ingested, query), cached(Warehouse(alone), query))
+    assert_rows_close(rows(ingested, query), rows(Warehouse(alone), query))
     assert rows(ingested, "SELECT count(*) FROM frame_embeds WHERE dataset = 'other'")[0][0] == sum(lengths)
 
 
