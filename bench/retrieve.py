@@ -9,7 +9,9 @@ each frame with 8 candidate boxes and 8 crop embeddings, 512-d, plus a whole-fra
             `retrievals`; and the same less the text encoders (a fixed cost)
   floor     the same arithmetic as dense numpy matrix products over arrays in memory, chunk by
             chunk (the chunks are regenerated from their seeds; only the arithmetic is timed):
-            logits = (C q + shift) * scale, argmax per frame, the chosen crops times (s, f)
+            logits = (C q + shift) * scale, argmax per frame, the chosen crops times (s, f);
+            and the same over the cache's own vector files, freshly memory-mapped (the cost of
+            reading stored vectors through the page cache, which any file-based cache pays)
 and reports zsbr / floor, the peak memory the retrieval added (resident set), whether its
 decisions equal the floor's, the cache's bytes on disk per frame, and an embed commit's latency
 at that size (open, 256 frames = 2,048 boxes + 2,048 crops + 256 frame embeds, close).
@@ -44,6 +46,7 @@ from zsbr.entry import entry_point  # noqa: E402
 from zsbr.retrieve.retrieve import RetrieveConfig, retrieve  # noqa: E402
 from zsbr.retrieve.tasks import Task, add_task  # noqa: E402
 from zsbr.storage import cache, db  # noqa: E402
+from zsbr.storage import vectors as vectors_module  # noqa: E402
 from zsbr.storage.warehouse import Warehouse  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
@@ -136,22 +139,53 @@ def commit_latency(warehouse: Warehouse, n: int, detector_key: str, clip_key: st
     return statistics.median(seconds)
 
 
+def floor_arithmetic(arrays: dict, q: np.ndarray, s: np.ndarray, f: np.ndarray, threshold: float) -> np.ndarray:
+    """The decisions of one chunk: logits = (C q + shift) * scale, the best box, its crop's margin."""
+    logits = ((arrays["class_embed"] @ q + arrays["shift"]) * arrays["scale"]).reshape(-1, BOXES)
+    best = logits.argmax(axis=1)
+    frames = np.arange(len(best))
+    chosen = arrays["crop_embed"].reshape(-1, CROPS, DIM)[frames, best]
+    margin = chosen.astype(np.float32) @ (s - f)
+    detected = 1 / (1 + np.exp(-logits[frames, best].astype(np.float64))) >= threshold
+    return detected & (margin > 0)
+
+
 def numpy_floor(n: int, q: np.ndarray, s: np.ndarray, f: np.ndarray, threshold: float, seed: int = 0) -> tuple[float, np.ndarray]:
-    """The floor's seconds (arithmetic only, chunk by chunk) and its decisions per frame."""
+    """The floor's seconds (arithmetic only, over arrays in memory, chunk by chunk) and its
+    decisions per frame."""
     seconds, decisions = 0.0, []
     for start in range(0, n, CHUNK):
         m = min(CHUNK, n - start)
         arrays = chunk_arrays(seed, start, m)
         began = time.perf_counter()
-        logits = ((arrays["class_embed"] @ q + arrays["shift"]) * arrays["scale"]).reshape(-1, BOXES)
-        best = logits.argmax(axis=1)
-        frames = np.arange(len(best))
-        chosen = arrays["crop_embed"].reshape(-1, CROPS, DIM)[frames, best]
-        margin = chosen @ (s - f)
-        detected = 1 / (1 + np.exp(-logits[frames, best].astype(np.float64))) >= threshold
-        decisions.append(detected & (margin > 0))
+        decisions.append(floor_arithmetic(arrays, q, s, f, threshold))
         seconds += time.perf_counter() - began
     return seconds, np.concatenate(decisions)
+
+
+def mapped_floor(warehouse: Warehouse, n: int, q, s, f, threshold: float, seed: int = 0) -> float:
+    """The same arithmetic over the cache's own vector files, memory-mapped afresh (as a new
+    process finds them: in the page cache, not yet in its memory): what reading the stored
+    vectors costs any program, before zsbr's own work. The shifts and scales come from the
+    generator (they are DuckDB columns, not part of a file's cost)."""
+    with db.read(warehouse) as con:
+        files = {t: con.execute("SELECT file, dim, dtype FROM vector_files WHERE table_name = ?", [t]).fetchall()[0]
+                 for t in ("boxes", "crops")}
+    maps = {t: np.memmap(vectors_module.vectors_dir(warehouse.root) / name, dtype=vectors_module.DTYPES[dtype], mode="r")
+            .reshape(-1, dim) for t, (name, dim, dtype) in files.items()}
+    seconds = 0.0
+    for start in range(0, n, CHUNK):
+        m = min(CHUNK, n - start)
+        arrays = chunk_arrays(seed, start, m)
+        began = time.perf_counter()
+        arrays["class_embed"] = maps["boxes"][start * BOXES: (start + m) * BOXES]
+        arrays["crop_embed"] = maps["crops"][start * CROPS: (start + m) * CROPS]
+        if arrays["class_embed"].dtype != np.float32:
+            arrays["class_embed"] = arrays["class_embed"].astype(np.float32)
+        floor_arithmetic(arrays, q, s, f, threshold)
+        seconds += time.perf_counter() - began
+    del maps
+    return seconds
 
 
 class PeakRSS:
@@ -230,20 +264,23 @@ def bench_size(n: int, detector, clip, repeat: int, vector_dtype: str, work_dir:
                 ).fetchall()[0][0]) for role in ("detect", "success", "failure"))
                 written[task.name] = decisions(con, task.name, n)
             floor, expected = numpy_floor(n, q, s, f, task.threshold)
+            mapped = mapped_floor(warehouse, n, q, s, f, task.threshold)
             seconds = summary.seconds
             runs.append({
                 "end_to_end_seconds": seconds["total"], "text_encode_seconds": seconds["prompts"],
                 "without_text_encoders_seconds": seconds["total"] - seconds["prompts"],
                 "scores_seconds": seconds["scores"], "sql_seconds": seconds["sql"], "write_seconds": seconds["write"],
-                "floor_seconds": floor, "peak_added_mb": memory.added_mb, "retrieved": summary.count_retrieved,
+                "floor_seconds": floor, "mapped_floor_seconds": mapped, "peak_added_mb": memory.added_mb, "retrieved": summary.count_retrieved,
                 "decisions_agreeing_with_floor": float(np.mean(written[task.name] == expected)),
             })
         latency = commit_latency(warehouse, n, detector.model_key, clip.model_key, vector_dtype)
     best = min(runs, key=lambda r: r["without_text_encoders_seconds"])  # the fastest run, whole
     floor = min(r["floor_seconds"] for r in runs)
+    mapped = min(r["mapped_floor_seconds"] for r in runs)
     return {
         "frames": n, "vector_dtype": vector_dtype, "vectors": n * (BOXES + CROPS + 1), "build_seconds": build_seconds,
-        "runs": runs, "best": best, "floor_seconds": floor,
+        "runs": runs, "best": best, "floor_seconds": floor, "mapped_floor_seconds": mapped,
+        "without_text_encoders_over_mapped_floor": best["without_text_encoders_seconds"] / mapped,
         "end_to_end_over_floor": best["end_to_end_seconds"] / floor,
         "without_text_encoders_over_floor": best["without_text_encoders_seconds"] / floor,
         "peak_added_mb": max(r["peak_added_mb"] for r in runs),
@@ -262,8 +299,10 @@ def report(results: list[dict], naive_per_frame: float, naive_source: str) -> st
         ("    scoring kernel (s)", lambda r: f"{r['best']['scores_seconds']:.3f}"),
         ("    SQL views (s)", lambda r: f"{r['best']['sql_seconds']:.3f}"),
         ("    write retrievals (s)", lambda r: f"{r['best']['write_seconds']:.3f}"),
-        ("numpy floor (s)", lambda r: f"{r['floor_seconds']:.3f}"),
+        ("numpy floor, arrays in memory (s)", lambda r: f"{r['floor_seconds']:.3f}"),
+        ("numpy floor, the vector files mapped (s)", lambda r: f"{r['mapped_floor_seconds']:.3f}"),
         ("less text encoders / floor (goal <= 3)", lambda r: f"{r['without_text_encoders_over_floor']:.1f}"),
+        ("less text encoders / mapped floor", lambda r: f"{r['without_text_encoders_over_mapped_floor']:.1f}"),
         ("end to end / floor", lambda r: f"{r['end_to_end_over_floor']:.1f}"),
         ("peak memory added (MB, goal <= 1024)", lambda r: f"{r['peak_added_mb']:.0f}"),
         ("decisions equal to the floor's", lambda r: f"{r['decisions_agreeing_with_floor']:.4f}"),

@@ -13,9 +13,6 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 
-import pyarrow as pa
-import pyarrow.compute as pc
-
 from zsbr.storage import db, schemas
 from zsbr.storage.db import insert, transaction
 from zsbr.errors import ZsbrError
@@ -145,30 +142,43 @@ def cached_camera(con, dataset: str, detector_key: str, clip_key: str, camera: s
     return cameras[0]
 
 
-def episode_scores(con, task: str, dataset: str, detector_key: str, clip_key: str, camera: str) -> pa.Table:
-    """task_episode_scores of one retrieval, as Arrow."""
+def decide(con, task: str, dataset: str, detector_key: str, clip_key: str, camera: str) -> dict:
+    """Evaluate task_episode_scores for one retrieval into the temporary table zsbr_decisions
+    (DuckDB's memory, which spills, not Python's) and return its counts."""
     params = {"task": task, "dataset": dataset, "detector_key": detector_key, "clip_key": clip_key, "camera": camera}
-    return con.sql(_EPISODE_SCORES, params=params).to_arrow_table()
+    con.execute(f"CREATE OR REPLACE TEMP TABLE zsbr_decisions AS {_EPISODE_SCORES}", params)
+    names = ("episodes", "incomplete", "retrieved", "detected", "frames", "frames_crop_cached")
+    values = con.execute("""
+        SELECT count(*), count(*) FILTER (WHERE NOT is_complete),
+            count(*) FILTER (WHERE is_complete AND retrieved), count(*) FILTER (WHERE is_complete AND detected),
+            coalesce(sum(count_frames) FILTER (WHERE is_complete), 0),
+            coalesce(sum(count_frames_crop_cached) FILTER (WHERE is_complete), 0)
+        FROM zsbr_decisions
+    """).fetchall()[0]
+    return dict(zip(names, values))
 
 
-def write_retrievals(con, scores: pa.Table, task: Task, dataset: str) -> int:
-    """Make the task's rows for the dataset equal `scores` (task_episode_scores rows) and record
-    the task that decided them, in one transaction: the old rows go, the new ones come.
+def write_retrievals(con, task: Task, dataset: str) -> int:
+    """Make the task's rows for the dataset equal the complete decisions of zsbr_decisions (`decide`)
+    and record the task that decided them, in one transaction: the old rows go, the new ones come.
 
     (retrievals has no key index: inserting a million rows through one cost seconds, and the
     replacement of a (task, dataset) whole keeps its rows unique. bench/README.md.)
     """
-    now = pa.scalar(datetime.now(timezone.utc), pa.timestamp("us", tz="UTC"))
+    now = datetime.now(timezone.utc)
     decided = [name for name in schemas.load("retrievals").names if name != "computed_at"]
-    rows = scores.select(decided).append_column("computed_at", pa.repeat(now, scores.num_rows))
     decided_by = {"task": task.name, "dataset": dataset, "definition": json.dumps(task.definition()),
-                  "computed_at": now.as_py()}
+                  "computed_at": now}
     with transaction(con):
         insert(con, "retrieval_tasks", [decided_by], "ON CONFLICT DO UPDATE SET definition = excluded.definition, "
                "computed_at = excluded.computed_at")
         con.execute("DELETE FROM retrievals WHERE task = $task AND dataset = $dataset",
                     {"task": task.name, "dataset": dataset})
-        return insert(con, "retrievals", rows)
+        columns = ", ".join(f'"{name}"' for name in decided)
+        return con.execute(
+            f"INSERT INTO retrievals BY NAME SELECT {columns}, $now AS computed_at FROM zsbr_decisions WHERE is_complete",
+            {"now": now},
+        ).fetchall()[0][0]
 
 
 def retrieve(con, task: Task, config: RetrieveConfig, detector, clip) -> RetrievalSummary:
@@ -186,19 +196,18 @@ def retrieve(con, task: Task, config: RetrieveConfig, detector, clip) -> Retriev
     seconds = {"prompts": lap()}
     score_task(con, task.name, config.dataset, camera, detector.model_key, clip.model_key)
     seconds["scores"] = lap()
-    scores = episode_scores(con, task.name, config.dataset, detector.model_key, clip.model_key, camera)
+    counts = decide(con, task.name, config.dataset, detector.model_key, clip.model_key, camera)
     seconds["sql"] = lap()
-    incomplete = pc.invert(scores["is_complete"])
-    count_incomplete = pc.sum(incomplete).as_py() or 0
-    if count_incomplete and not config.skip_incomplete:
-        raise ZsbrError(
-            f"task {task.name!r} on {config.dataset!r}: {count_incomplete} episode(s) need crops the cache lacks "
-            f"(view task_missing_crops); run `zsbr embed --fill-missing-crops --task {task.name} --dataset "
-            f"{config.dataset}`, or pass --skip-incomplete to write the other episodes only"
-        )
-    if count_incomplete:
-        scores = scores.filter(pc.invert(incomplete))
-    written = write_retrievals(con, scores, task, config.dataset)
+    try:
+        if counts["incomplete"] and not config.skip_incomplete:
+            raise ZsbrError(
+                f"task {task.name!r} on {config.dataset!r}: {counts['incomplete']} episode(s) need crops the cache "
+                f"lacks (view task_missing_crops); run `zsbr embed --fill-missing-crops --task {task.name} --dataset "
+                f"{config.dataset}`, or pass --skip-incomplete to write the other episodes only"
+            )
+        written = write_retrievals(con, task, config.dataset)
+    finally:
+        con.execute("DROP TABLE IF EXISTS zsbr_decisions")
     seconds["write"] = lap()
     count_dataset = con.execute(
         "SELECT count(*) FROM episodes WHERE dataset = $dataset", {"dataset": config.dataset}
@@ -210,12 +219,12 @@ def retrieve(con, task: Task, config: RetrieveConfig, detector, clip) -> Retriev
         detector_key=detector.model_key,
         clip_key=clip.model_key,
         count_episodes=written,
-        count_retrieved=pc.sum(scores["retrieved"]).as_py() or 0,
-        count_detected=pc.sum(scores["detected"]).as_py() or 0,
-        count_skipped=count_incomplete,
-        count_uncached=max(count_dataset - written - count_incomplete, 0),
-        count_frames=pc.sum(scores["count_frames"]).as_py() or 0,
-        count_frames_crop_cached=pc.sum(scores["count_frames_crop_cached"]).as_py() or 0,
+        count_retrieved=counts["retrieved"],
+        count_detected=counts["detected"],
+        count_skipped=counts["incomplete"],
+        count_uncached=max(count_dataset - written - counts["incomplete"], 0),
+        count_frames=counts["frames"],
+        count_frames_crop_cached=counts["frames_crop_cached"],
         count_prompts_embedded=count_embedded,
         tiny_models=tiny_models(con, [detector.model_key, clip.model_key]),
         seconds={**seconds, "total": time.perf_counter() - clock[0]},

@@ -73,10 +73,16 @@ def _similarities(vector_file: vectors.VectorFile, ids: np.ndarray, directions: 
     """[len(ids), 3] similarities of the vectors `ids` (NaN where the id is missing)."""
     out = np.full((len(ids), directions.shape[1]), np.nan, np.float32)
     present = np.flatnonzero(ids >= 0)
-    present = present[np.argsort(ids[present], kind="stable")]  # each batch reads one stretch of the file
-    for start in range(0, len(present), BATCH_ROWS):
-        at = present[start: start + BATCH_ROWS]
+    present = present[np.argsort(ids[present], kind="stable")]
+    # A batch spans at most BATCH_ROWS rows of the file: sparse ids (one crop in eight) would
+    # otherwise map, and fault in, eight times the pages they need.
+    sorted_ids = ids[present]
+    start = 0
+    while start < len(present):
+        end = int(np.searchsorted(sorted_ids, sorted_ids[start] + BATCH_ROWS, side="left"))
+        at = present[start:end]
         out[at] = vector_file.dot(ids[at], directions)
+        start = end
     return out
 
 
