@@ -20,7 +20,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from zsbr.storage import schemas, vectors
+from zsbr.storage import db, schemas, vectors
 from zsbr.storage.schemas import TableSchema
 
 FRAME_KEY = ("dataset", "episode_id", "step_index", "camera")
@@ -115,10 +115,4 @@ def insert_rows(con, root, table: str, rows: pa.Table, vector_dtype: str | None 
         dim = len(column[0]) if len(column) else 0
         matrix = column.flatten().to_numpy(zero_copy_only=False).reshape(-1, dim)
         ids[at] = vectors.append(con, root, table, model_key, matrix, vector_dtype)
-    stored = rows.drop_columns([vector_column]).append_column("vector_id", pa.array(ids))
-    stored = schemas.load(table).conform(stored)
-    con.register("zsbr_new_rows", stored)
-    try:
-        return con.execute(f'INSERT INTO "{table}" SELECT * FROM zsbr_new_rows').fetchall()[0][0]
-    finally:
-        con.unregister("zsbr_new_rows")
+    return db.insert(con, table, rows.drop_columns([vector_column]).append_column("vector_id", pa.array(ids)))
