@@ -143,7 +143,7 @@ def cache_bytes(con, detector_key: str, clip_key: str) -> dict:
         rows = con.sql(f"SELECT * FROM {table} WHERE {key} = $k", params={"k": value}).to_arrow_table()
         stored = con.execute("SELECT dim, dtype FROM vector_files WHERE table_name = ? AND model_key = ?",
                              [table, value]).fetchall()
-        vector_bytes = rows.num_rows * stored[0][0] * vectors.DTYPES[stored[0][1]].itemsize if stored else 0
+        vector_bytes = rows.num_rows * vectors.row_bytes(stored[0][1], stored[0][0]) if stored else 0
         payload[table] = rows.nbytes + vector_bytes
     return payload
 

@@ -15,8 +15,8 @@ each frame with 8 candidate boxes and 8 crop embeddings, 512-d, plus a whole-fra
 and reports zsbr / floor, the peak memory the retrieval added (resident set), whether its
 decisions equal the floor's, the cache's bytes on disk per frame, and an embed commit's latency
 at that size (open, 256 frames = 2,048 boxes + 2,048 crops + 256 frame embeds, close).
-`--vector-dtype fp32,fp16` builds each size once per storage dtype and reports the fraction of
-decisions fp16 changes against fp32. `--baseline REV` runs the same at REV (bench/baseline.py).
+`--vector-dtype fp32,fp16,int8` builds each size once per storage dtype and reports the fraction
+of decisions each changes against fp32. `--baseline REV` runs the same at REV (bench/baseline.py).
 
     .venv/bin/python bench/retrieve.py [--frames 10000,100000,300000] [--repeat 3] [--baseline 9b09bd4]
 """
@@ -171,17 +171,30 @@ def mapped_floor(warehouse: Warehouse, n: int, q, s, f, threshold: float, seed: 
     with db.read(warehouse) as con:
         files = {t: con.execute("SELECT file, dim, dtype FROM vector_files WHERE table_name = ?", [t]).fetchall()[0]
                  for t in ("boxes", "crops")}
-    maps = {t: np.memmap(vectors_module.vectors_dir(warehouse.root) / name, dtype=vectors_module.DTYPES[dtype], mode="r")
-            .reshape(-1, dim) for t, (name, dim, dtype) in files.items()}
+    maps = {t: (np.memmap(vectors_module.vectors_dir(warehouse.root) / name, dtype=np.uint8, mode="r")
+                .reshape(-1, vectors_module.row_bytes(dtype, dim)), dtype, dim) for t, (name, dim, dtype) in files.items()}
+
+    def rows(table: str, start: int, stop: int) -> np.ndarray:
+        raw, dtype, dim = maps[table]
+        raw = raw[start:stop]
+        if dtype == "fp32":
+            return raw.view("<f4")
+        parts = []
+        for block in (raw[i: i + 4096] for i in range(0, len(raw), 4096)):  # widened a slice at a time
+            if dtype == "int8":  # a float32 scale, then dim int8 values
+                scale = np.ascontiguousarray(block[:, :4]).view("<f4")
+                parts.append(block[:, 4:].view(np.int8).astype(np.float32) * scale)
+            else:
+                parts.append(block.view(vectors_module.DTYPES[dtype]).astype(np.float32))
+        return np.concatenate(parts)
+
     seconds = 0.0
     for start in range(0, n, CHUNK):
         m = min(CHUNK, n - start)
         arrays = chunk_arrays(seed, start, m)
         began = time.perf_counter()
-        arrays["class_embed"] = maps["boxes"][start * BOXES: (start + m) * BOXES]
-        arrays["crop_embed"] = maps["crops"][start * CROPS: (start + m) * CROPS]
-        if arrays["class_embed"].dtype != np.float32:
-            arrays["class_embed"] = arrays["class_embed"].astype(np.float32)
+        arrays["class_embed"] = rows("boxes", start * BOXES, (start + m) * BOXES)
+        arrays["crop_embed"] = rows("crops", start * CROPS, (start + m) * CROPS)
         floor_arithmetic(arrays, q, s, f, threshold)
         seconds += time.perf_counter() - began
     del maps
@@ -341,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", default="10000,100000,300000", help="cache sizes, comma-separated")
     parser.add_argument("--repeat", type=int, default=3, help="new tasks timed per size (best reported)")
-    parser.add_argument("--vector-dtype", default="fp32", help="storage dtypes, comma-separated: fp32,fp16")
+    parser.add_argument("--vector-dtype", default="fp32", help="storage dtypes, comma-separated: fp32,fp16,int8")
     parser.add_argument("--work-dir", default=None, help="where the caches are built (default: the system temp dir)")
     parser.add_argument("--models", default=str(OUT / "models" / "base"),
                         help="directory of default-size random models (written there if absent)")

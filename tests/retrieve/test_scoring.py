@@ -1,6 +1,6 @@
 """The scoring kernel (zsbr.retrieve.scoring) against a numpy reference on a synthetic cache written
 through the real cache writer (zsbr.storage.cache) into a real warehouse: frames whose boxes were
-committed in two parts, frames without a crop for their best box, fp16 storage."""
+committed in two parts, frames without a crop for their best box, fp16 and int8 storage."""
 
 from __future__ import annotations
 
@@ -88,9 +88,17 @@ def register_prompts(con, rng, texts: dict[str, str]) -> dict:
     return embeds
 
 
-def reference_scores(ref: dict, embeds: dict, rounding: np.dtype) -> dict:
+def stored(vector: np.ndarray, vector_dtype: str) -> np.ndarray:
+    """A vector as its storage keeps it: rounded to fp16, or int8 steps of max |v| / 127."""
+    if vector_dtype == "int8":
+        scale = np.float32(np.abs(vector).max() / 127)
+        return np.clip(np.rint(vector / scale), -127, 127).astype(np.float64) * scale
+    return np.asarray(vector, np.float16 if vector_dtype == "fp16" else np.float32).astype(np.float64)
+
+
+def reference_scores(ref: dict, embeds: dict, vector_dtype: str) -> dict:
     """Per frame: (best rank, its logit, crop margin or None, whole-frame margin)."""
-    r = lambda v: np.asarray(v, rounding).astype(np.float64)  # noqa: E731 (the storage precision)
+    r = lambda v: stored(v, vector_dtype)  # noqa: E731
     margin_direction = embeds["success"].astype(np.float64) - embeds["failure"]
     out = {}
     for frame in ref["frames"]:
@@ -103,7 +111,7 @@ def reference_scores(ref: dict, embeds: dict, rounding: np.dtype) -> dict:
     return out
 
 
-@pytest.mark.parametrize("vector_dtype", ["fp32", "fp16"])
+@pytest.mark.parametrize("vector_dtype", ["fp32", "fp16", "int8"])
 def test_frame_scores_equal_a_numpy_reference(tmp_path, vector_dtype):
     rng = np.random.default_rng(7)
     warehouse = Warehouse(tmp_path / "w")
@@ -117,7 +125,7 @@ def test_frame_scores_equal_a_numpy_reference(tmp_path, vector_dtype):
         got = {(e, s): row for e, s, *row in con.execute(
             "SELECT episode_id, step_index, rank, logit, margin, is_whole_image, is_crop_cached, count_candidates "
             "FROM task_frame_scores WHERE task = 't'").fetchall()}
-    expected = reference_scores(ref, embeds, np.float16 if vector_dtype == "fp16" else np.float32)
+    expected = reference_scores(ref, embeds, vector_dtype)
     assert set(got) == set(expected)
     assert {row[0] >= CROPS for row in got.values()} == {True, False}  # some best boxes have no crop
     for frame, (rank, logit, crop_margin, whole_margin) in expected.items():

@@ -38,8 +38,8 @@ def register(subparsers, common) -> None:
     parser.add_argument("--all-patches", action="store_true", help="cache every patch as a candidate box")
     parser.add_argument(
         "--vector-dtype", choices=sorted(VECTOR_DTYPES), default=None,
-        help="how the cached vectors are stored: fp32 (default for a new cache) | fp16 (half the bytes; "
-        "a model's vectors keep the storage they started with)",
+        help="how the cached vectors are stored: fp32 (default for a new cache) | fp16 (half the bytes) | "
+        "int8 (a quarter, with a scale per vector); a model's vectors keep the storage they started with",
     )
     parser.add_argument(
         "--batch-size", type=int, default=None, help="frames per batch and per commit (default 8 on a CPU, 64 on a GPU)"

@@ -30,7 +30,7 @@ class EmbedConfig:
     top_k: int = 32  # candidate boxes cached per frame
     k_crop: int = 8  # of those, the best ones whose crops CLIP embeds
     all_patches: bool = False  # cache every patch as a candidate (exact arbitrary queries; big)
-    vector_dtype: str | None = None  # fp32 | fp16: how cached vectors are stored; None: as already stored, else fp32
+    vector_dtype: str | None = None  # fp32 | fp16 | int8: how cached vectors are stored; None: as already stored, else fp32
     batch_size: int | None = None  # frames per model batch and per commit; None: DEFAULT_BATCH_SIZE of the device
     engine: str = "local"  # local: this process | ray: a Ray Data actor pool (zsbr.embed.ray_engine)
     address: str | None = None  # ray: the cluster to join (ray://head:10001, auto); None: start a local one

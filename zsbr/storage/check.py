@@ -26,14 +26,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from zsbr.errors import ZsbrError
-from zsbr.storage import faults
+from zsbr.storage import faults, vectors
 from zsbr.storage.warehouse import (
     MANIFEST_FILE, READABLE_PARTITION_VERSIONS, SOURCE_TABLES, SOURCES_DIR, TABLE_FILES, Warehouse,
 )
 
 PARQUET_MAGIC = b"PAR1"
-VECTORS_DIR = "vectors"
-VECTOR_ITEMSIZE = {"fp32": 4, "fp16": 2, "bf16": 2, "float32": 4, "float16": 2, "bfloat16": 2, "int8": 1}
 # The options of `zsbr ingest` a manifest's config may hold, with their defaults (zsbr.ingest.IngestConfig).
 INGEST_OPTIONS = (
     ("split", "--split", "train"),
@@ -318,7 +316,7 @@ def _check_database(warehouse: Warehouse, open_database, quick: bool, report: Re
 
 
 def _check_vectors(warehouse: Warehouse, rows: list[tuple] | None, report: Report) -> None:
-    folder = warehouse.root / VECTORS_DIR
+    folder = vectors.vectors_dir(warehouse.root)
     if not folder.is_dir():
         return
     if rows is None:
@@ -332,8 +330,7 @@ def _check_vectors(warehouse: Warehouse, rows: list[tuple] | None, report: Repor
     for table, model_key, name, dim, dtype, count in rows:
         report.vector_files += 1
         path = folder / name
-        itemsize = VECTOR_ITEMSIZE.get(dtype)
-        expected = None if itemsize is None else count * dim * itemsize
+        expected = vectors.row_bytes(dtype, dim) * count if dtype in vectors.DTYPES else None
         try:
             size = path.stat().st_size
         except FileNotFoundError:

@@ -29,12 +29,15 @@ import numpy as np
 from zsbr.errors import ZsbrError
 
 VECTORS_DIR = "vectors"
-DTYPES = {"fp32": np.dtype("<f4"), "fp16": np.dtype("<f2")}
+# How a file stores its rows: float32, float16, or int8 with a per-vector float32 scale in front
+# of the row (vector ~= scale * int8 values; scale = max |value| / 127): 4, 2 or ~1 byte a value.
+DTYPES = {"fp32": np.dtype("<f4"), "fp16": np.dtype("<f2"), "int8": np.dtype("i1")}
+_SCALE_BYTES = 4  # int8 rows: the row's float32 scale
 DEFAULT_DTYPE = "fp32"
 # Which model's key names a cache table's vector file.
 MODEL_COLUMN = {"boxes": "detector_key", "crops": "clip_key", "frame_embeds": "clip_key"}
 VECTOR_COLUMN = {"boxes": "class_embed", "crops": "image_embed", "frame_embeds": "image_embed"}
-_WIDEN_ROWS = 4096  # fp16 rows widened to float32 at a time
+_WIDEN_ROWS = 4096  # fp16 / int8 rows widened to float32 at a time
 _APPEND_LOCK = threading.Lock()  # appends of one process's threads (processes: DuckDB's write lock)
 
 
@@ -46,6 +49,25 @@ def file_name(table: str, model_key: str, dtype: str) -> str:
 
 def vectors_dir(root: Path) -> Path:
     return Path(root) / VECTORS_DIR
+
+
+def row_bytes(dtype: str, dim: int) -> int:
+    """Bytes one vector takes in a file of `dtype`."""
+    return dim * DTYPES[dtype].itemsize + (_SCALE_BYTES if dtype == "int8" else 0)
+
+
+def encode(vectors: np.ndarray, dtype: str) -> bytes:
+    """Rows as a file of `dtype` stores them."""
+    if dtype != "int8":
+        return np.ascontiguousarray(vectors, dtype=DTYPES[dtype]).tobytes()
+    vectors = np.asarray(vectors, np.float32)
+    scale = np.abs(vectors).max(axis=1) / 127
+    scale[scale == 0] = 1
+    values = np.clip(np.rint(vectors / scale[:, None]), -127, 127).astype(np.int8)
+    rows = np.empty((len(vectors), _SCALE_BYTES + vectors.shape[1]), np.uint8)
+    rows[:, :_SCALE_BYTES] = scale.astype("<f4").view(np.uint8).reshape(-1, _SCALE_BYTES)
+    rows[:, _SCALE_BYTES:] = values.view(np.uint8)
+    return rows.tobytes()
 
 
 def check_dtype(dtype: str) -> str:
@@ -89,16 +111,16 @@ def append(con, root: Path, table: str, model_key: str, vectors: np.ndarray, dty
             )
     if vectors.shape[1] != dim:
         raise ZsbrError(f"{table} vectors of {model_key}: {vectors.shape[1]}-d, the file holds {dim}-d")
-    data = np.ascontiguousarray(vectors, dtype=DTYPES[stored_dtype])
+    data = encode(vectors, stored_dtype)
     path = vectors_dir(root) / name
     path.parent.mkdir(parents=True, exist_ok=True)
-    committed_bytes = count * dim * DTYPES[stored_dtype].itemsize
+    committed_bytes = count * row_bytes(stored_dtype, dim)
     with _APPEND_LOCK:
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             os.ftruncate(fd, committed_bytes)  # what a failed commit left after the count
             os.lseek(fd, committed_bytes, os.SEEK_SET)
-            view = memoryview(data).cast("B")
+            view = memoryview(data)
             while view:
                 view = view[os.write(fd, view):]
             os.fsync(fd)
@@ -109,9 +131,9 @@ def append(con, root: Path, table: str, model_key: str, vectors: np.ndarray, dty
             os.close(fd)
     con.execute(
         "UPDATE vector_files SET count_vectors = ? WHERE table_name = ? AND model_key = ?",
-        [count + len(data), table, model_key],
+        [count + len(vectors), table, model_key],
     )
-    return np.arange(count, count + len(data), dtype=np.int64)
+    return np.arange(count, count + len(vectors), dtype=np.int64)
 
 
 class VectorFile:
@@ -123,13 +145,15 @@ class VectorFile:
     """
 
     def __init__(self, path: Path | None, dtype: str, dim: int, count: int):
-        self.path, self.dtype, self.dim, self.count = path, DTYPES[dtype], dim, count
+        self.path, self.dtype_name, self.dim, self.count = path, dtype, dim, count
+        self.dtype = DTYPES[dtype]
+        self.row_bytes = row_bytes(dtype, dim)
 
     def __len__(self) -> int:
         return self.count
 
     def __repr__(self) -> str:
-        return f"VectorFile({str(self.path)!r}, {self.count} x {self.dim} {self.dtype})"
+        return f"VectorFile({str(self.path)!r}, {self.count} x {self.dim} {self.dtype_name})"
 
     def rows(self, ids) -> np.ndarray:
         """The vectors `ids` as a float32 [len(ids), dim] copy."""
@@ -148,16 +172,15 @@ class VectorFile:
         low, high = int(ids.min()), int(ids.max())
         if low < 0 or high >= self.count:
             raise ZsbrError(f"{self.path}: vector ids {low}..{high} outside the {self.count} committed")
-        row_bytes = self.dim * self.dtype.itemsize
-        start = low * row_bytes
+        start = low * self.row_bytes
         offset = start - start % mmap.ALLOCATIONGRANULARITY
-        length = (high + 1) * row_bytes - offset
+        length = (high + 1) * self.row_bytes - offset
         consecutive = high - low + 1 == len(ids) and bool(np.all(np.diff(ids) == 1))
         with open(self.path, "rb") as file:
             span = mmap.mmap(file.fileno(), length, offset=offset, access=mmap.ACCESS_READ)
             try:
-                mapped = np.frombuffer(span, dtype=self.dtype, count=(high + 1 - low) * self.dim, offset=start - offset)
-                block = mapped.reshape(-1, self.dim)
+                mapped = np.frombuffer(span, dtype=np.uint8, count=(high + 1 - low) * self.row_bytes, offset=start - offset)
+                block = mapped.reshape(-1, self.row_bytes)
                 block = block if consecutive else block[ids - low]
                 out = self._product(block, matrix)
                 del mapped, block
@@ -166,10 +189,22 @@ class VectorFile:
         return out
 
     def _product(self, block: np.ndarray, matrix: np.ndarray | None) -> np.ndarray:
-        if self.dtype == np.float32:
-            return np.array(block, dtype=np.float32) if matrix is None else block @ matrix
-        parts = [block[i: i + _WIDEN_ROWS].astype(np.float32) for i in range(0, len(block), _WIDEN_ROWS)]
-        return np.concatenate(parts if matrix is None else [part @ matrix for part in parts])
+        """`block` holds raw rows (uint8, row_bytes wide)."""
+        if self.dtype_name == "fp32":
+            values = block.view("<f4")
+            return np.array(values, dtype=np.float32) if matrix is None else values @ matrix
+        parts = []
+        for i in range(0, len(block), _WIDEN_ROWS):
+            rows = block[i: i + _WIDEN_ROWS]
+            if self.dtype_name == "int8":
+                scale = np.ascontiguousarray(rows[:, :_SCALE_BYTES]).view("<f4")[:, 0]
+                values = rows[:, _SCALE_BYTES:].view(np.int8).astype(np.float32)
+                parts.append(values * scale[:, None] if matrix is None else
+                             (values @ matrix) * (scale if np.ndim(matrix) == 1 else scale[:, None]))
+            else:
+                values = rows.view(self.dtype).astype(np.float32)
+                parts.append(values if matrix is None else values @ matrix)
+        return np.concatenate(parts)
 
 
 def open_file(con, root: Path | None, table: str, model_key: str) -> VectorFile:
@@ -179,7 +214,7 @@ def open_file(con, root: Path | None, table: str, model_key: str) -> VectorFile:
         return VectorFile(None, DEFAULT_DTYPE, row[1] if row else 0, 0)
     name, dim, dtype, count = row
     path = vectors_dir(root) / name
-    expected = count * dim * DTYPES[dtype].itemsize
+    expected = count * row_bytes(dtype, dim)
     size = path.stat().st_size if path.is_file() else -1
     if size < expected:
         raise ZsbrError(
