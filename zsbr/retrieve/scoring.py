@@ -142,7 +142,7 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
     `con` is a write connection to the warehouse (its vector files are found beside its
     database); the replacement is one transaction.
     """
-    root = db.root_of(con)
+    root = vectors.root_of(con)
     settings = con.execute("SELECT crop, no_detection_rule FROM task_settings WHERE task = ?", [task]).fetchall()
     if not settings:
         raise ZsbrError(f"no task {task!r} (zsbr tasks list)")

@@ -89,12 +89,6 @@ def connect(warehouse: Warehouse, read_only: bool = False) -> duckdb.DuckDBPyCon
     return open_reader(warehouse) if read_only else open_writer(warehouse)
 
 
-def root_of(con: duckdb.DuckDBPyConnection) -> Path | None:
-    """The warehouse root of a connection opened by this module (None: an in-memory one)."""
-    rows = con.execute("SELECT path FROM duckdb_databases() WHERE database_name = current_database()").fetchall()
-    return Path(rows[0][0]).parent if rows and rows[0][0] else None
-
-
 def refresh_views(warehouse: Warehouse) -> None:
     """Bring the stored views up to date (a short write; nothing when they already are)."""
     open_writer(warehouse).close()

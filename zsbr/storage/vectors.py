@@ -25,6 +25,7 @@ import threading
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 
 from zsbr.errors import ZsbrError
 
@@ -45,6 +46,13 @@ def file_name(table: str, model_key: str, dtype: str) -> str:
     """The file's path under vectors/: the model key is long and holds '/', so it is hashed."""
     digest = hashlib.sha256(model_key.encode()).hexdigest()[:20]
     return f"{table}/{digest}-{dtype}.bin"
+
+
+def root_of(con) -> Path | None:
+    """The warehouse root of a connection to its zsbr.duckdb (None: an in-memory connection):
+    the vector files lie beside the database."""
+    rows = con.execute("SELECT path FROM duckdb_databases() WHERE database_name = current_database()").fetchall()
+    return Path(rows[0][0]).parent if rows and rows[0][0] else None
 
 
 def vectors_dir(root: Path) -> Path:
@@ -233,12 +241,8 @@ def read(con, root: Path | None, table: str, model_key: str, ids) -> np.ndarray:
 def of_rows(con, table: str, rows) -> np.ndarray:
     """The float32 vectors [N, dim] of cache rows of `table`, in their order: `rows` is a pyarrow
     Table (or a list of dicts) with `vector_id` and the table's model column (MODEL_COLUMN)."""
-    import pyarrow as pa
-
     if not isinstance(rows, pa.Table):
         rows = pa.Table.from_pylist(list(rows))
-    from zsbr.storage.db import root_of
-
     ids = rows["vector_id"].to_numpy()
     models = rows[MODEL_COLUMN[table]].to_pylist()
     out = None
