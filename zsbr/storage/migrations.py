@@ -43,6 +43,23 @@ import pyarrow as pa
 
 from zsbr.errors import ZsbrError
 
+def _create(table: str, *parts: str) -> str:
+    """A frozen CREATE TABLE statement from its column (and key) clauses."""
+    return f'CREATE TABLE IF NOT EXISTS "{table}" ({", ".join(parts)})'
+
+
+# Column clauses several formats' statements share (each, once written, frozen like the rest).
+_RETRIEVAL = ('"task" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL, '
+              '"margin" FLOAT, "detected" BOOLEAN NOT NULL, "retrieved" BOOLEAN NOT NULL, '
+              '"detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL')
+_RETRIEVAL_FRAME_3 = '"camera" VARCHAR, "step_index" INTEGER, "rank" INTEGER, "score" FLOAT, "is_whole_image" BOOLEAN'
+_RETRIEVALS_KEY = 'PRIMARY KEY ("task", "dataset", "episode_id")'
+_COMPUTED_AT = '"computed_at" TIMESTAMP WITH TIME ZONE NOT NULL'
+_TASK_PROMPTS = ('"name" VARCHAR NOT NULL, "detect_prompts" VARCHAR[] NOT NULL, "success_prompts" VARCHAR[] NOT NULL, '
+                 '"failure_prompts" VARCHAR[] NOT NULL, "detector" VARCHAR NOT NULL, "clip" VARCHAR NOT NULL, '
+                 '"threshold" FLOAT NOT NULL, "frame_rule" VARCHAR NOT NULL')
+_TASK_RULES = '"crop" VARCHAR NOT NULL, "no_detection_rule" VARCHAR NOT NULL, "origin" VARCHAR NOT NULL'
+
 # The CREATE TABLE statements of each format's derived tables in zsbr.duckdb, frozen.
 FORMAT_TABLES: dict[int, dict[str, str]] = {}
 
@@ -81,22 +98,9 @@ FORMAT_TABLES[1] = {  # schemas/*.json at c0a0d5a
             "model_key" VARCHAR NOT NULL, "text" VARCHAR NOT NULL, "text_embed" FLOAT[] NOT NULL,
             "created_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("model_key", "text")
         )""",
-    "retrievals": """
-        CREATE TABLE IF NOT EXISTS "retrievals" (
-            "task" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL,
-            "margin" FLOAT, "detected" BOOLEAN NOT NULL, "retrieved" BOOLEAN NOT NULL,
-            "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL,
-            "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("task", "dataset", "episode_id")
-        )""",
-    "tasks": """
-        CREATE TABLE IF NOT EXISTS "tasks" (
-            "name" VARCHAR NOT NULL, "detect_prompts" VARCHAR[] NOT NULL,
-            "success_prompts" VARCHAR[] NOT NULL, "failure_prompts" VARCHAR[] NOT NULL,
-            "detector" VARCHAR NOT NULL, "clip" VARCHAR NOT NULL, "threshold" FLOAT NOT NULL,
-            "frame_rule" VARCHAR NOT NULL, "camera" VARCHAR, "crop" VARCHAR NOT NULL,
-            "no_detection_rule" VARCHAR NOT NULL, "origin" VARCHAR NOT NULL,
-            "created_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("name")
-        )""",
+    "retrievals": _create("retrievals", _RETRIEVAL, _COMPUTED_AT, _RETRIEVALS_KEY),
+    "tasks": _create("tasks", _TASK_PROMPTS, '"camera" VARCHAR', _TASK_RULES, '"created_at" TIMESTAMP WITH TIME ZONE NOT NULL',
+                     'PRIMARY KEY ("name")'),
 }
 
 FORMAT_TABLES[2] = {  # schemas/*.json at 0f92e51 (to 7e270ad^): format 1's, and embed_runs
@@ -121,23 +125,9 @@ FORMAT_TABLES[3] = {  # schemas/*.json at 7e270ad: tasks and retrievals gain col
             "task" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "definition" VARCHAR NOT NULL,
             "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("task", "dataset")
         )""",
-    "retrievals": """
-        CREATE TABLE IF NOT EXISTS "retrievals" (
-            "task" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL,
-            "margin" FLOAT, "detected" BOOLEAN NOT NULL, "retrieved" BOOLEAN NOT NULL,
-            "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL, "camera" VARCHAR,
-            "step_index" INTEGER, "rank" INTEGER, "score" FLOAT, "is_whole_image" BOOLEAN,
-            "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("task", "dataset", "episode_id")
-        )""",
-    "tasks": """
-        CREATE TABLE IF NOT EXISTS "tasks" (
-            "name" VARCHAR NOT NULL, "detect_prompts" VARCHAR[] NOT NULL,
-            "success_prompts" VARCHAR[] NOT NULL, "failure_prompts" VARCHAR[] NOT NULL,
-            "detector" VARCHAR NOT NULL, "clip" VARCHAR NOT NULL, "threshold" FLOAT NOT NULL,
-            "frame_rule" VARCHAR NOT NULL, "aggregate" VARCHAR NOT NULL, "last_n" INTEGER, "camera" VARCHAR,
-            "crop" VARCHAR NOT NULL, "no_detection_rule" VARCHAR NOT NULL, "origin" VARCHAR NOT NULL,
-            "created_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("name")
-        )""",
+    "retrievals": _create("retrievals", _RETRIEVAL, _RETRIEVAL_FRAME_3, _COMPUTED_AT, _RETRIEVALS_KEY),
+    "tasks": _create("tasks", _TASK_PROMPTS, '"aggregate" VARCHAR NOT NULL, "last_n" INTEGER, "camera" VARCHAR',
+                     _TASK_RULES, '"created_at" TIMESTAMP WITH TIME ZONE NOT NULL', 'PRIMARY KEY ("name")'),
 }
 
 # Format 2's key/value table (format_version, views_fingerprint).
@@ -311,14 +301,7 @@ FORMAT_TABLES[4] = {  # schemas/*.json at the commit that made format 4: vectors
             "dim" INTEGER NOT NULL, "dtype" VARCHAR NOT NULL, "count_vectors" BIGINT NOT NULL,
             PRIMARY KEY ("table_name", "model_key")
         )""",
-    "retrievals": """
-        CREATE TABLE IF NOT EXISTS "retrievals" (
-            "task" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL,
-            "margin" FLOAT, "detected" BOOLEAN NOT NULL, "retrieved" BOOLEAN NOT NULL,
-            "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL, "camera" VARCHAR,
-            "step_index" INTEGER, "rank" INTEGER, "score" FLOAT, "is_whole_image" BOOLEAN,
-            "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL
-        )""",
+    "retrievals": _create("retrievals", _RETRIEVAL, _RETRIEVAL_FRAME_3, _COMPUTED_AT),  # no key index
     "frame_scores": """
         CREATE TABLE IF NOT EXISTS "frame_scores" (
             "task" VARCHAR NOT NULL, "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL,
