@@ -1,15 +1,5 @@
-"""Read LeRobot datasets (format v2.0 / v2.1 per-episode files, v3.0 chunked files), episode by episode.
-
-- meta/info.json gives the version, fps, features and the data / video path templates;
-- episodes rows come from the episode metadata (v2.x meta/episodes.jsonl, v3.0 meta/episodes/*.parquet)
-  and the task texts (meta/tasks.jsonl or meta/tasks.parquet) that each step's task_index names;
-- steps rows come from the data Parquet: `action`, every other numeric feature as obs_<name>
-  (`observation.` dropped, dots -> underscores), next.reward / next.done as reward / done;
-- frames rows only at the steps --frames selects: image features stored in the Parquet keep
-  their bytes; video frames are decoded with PyAV at the step's timestamp (v3.0: plus the episode's
-  from_timestamp in the shared MP4) and stored as PNG.
-Statistics (stats.json, episodes_stats.jsonl, v3.0's stats/* columns) are not read.
-"""
+"""`LeRobotSource`: a LeRobot dataset directory read episode by episode into `Episode`s: its
+steps from the data Parquet, its frames stored in the Parquet or decoded from its videos."""
 
 from __future__ import annotations
 
@@ -17,158 +7,24 @@ import io
 import json
 import re
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
-import av
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 from PIL import Image
 
-from zsbr.frames import FrameSelection
 from zsbr.errors import ZsbrError
+from zsbr.frames import FrameSelection
 from zsbr.ingest.episode import Episode, FrameBlock
+from zsbr.ingest.lerobot.metadata import INFO_PATH, EpisodeMeta, flat_names, read_episodes, read_info, read_parquet, read_tasks
+from zsbr.ingest.lerobot.video import Video
 from zsbr.ingest.png import encode_png_stack
 from zsbr.ingest.rlds import _image_format
 
-INFO_PATH = "meta/info.json"
-VERSIONS = {"v2.0": 2, "v2.1": 2, "v3.0": 3}
-DEFAULT_CHUNKS_SIZE = 1000
-DEFAULT_PATHS = {  # LeRobot's templates, for an info.json without data_path / video_path
-    2: ("data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-        "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"),
-    3: ("data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-        "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"),
-}
 NUMERIC = {"float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "bool"}
 STEP_FIELDS = {"next.reward": "reward", "next.done": "done"}  # features with a steps column of their own
 NOT_KEPT = ("episode_index", "index", "next.success")  # in the episode key, derivable, or the label
 OPTIONAL_COLUMNS = ("timestamp", "task_index", "next.success")  # read where present
-# LeRobot's own default `tolerance_s`: a frame is the step's when their times differ by less.
-TIMESTAMP_TOLERANCE_S = 1e-4
-SEEK_AHEAD_S = 1.0  # a wanted frame further ahead than this is reached by seeking, not decoding on
-
-
-@dataclass(frozen=True)
-class EpisodeMeta:
-    index: int
-    length: int
-    tasks: tuple[str, ...]  # as the episode metadata lists them
-    data_file: Path
-    videos: dict[str, tuple[Path, float]]  # video key -> (its MP4, the episode's start time in it)
-
-    @property
-    def name(self) -> str:
-        return f"episode_{self.index:06d}"
-
-
-def read_info(root: Path) -> tuple[dict, int]:
-    """info.json and the format's major version (2 or 3); unknown versions are refused."""
-    path = root / INFO_PATH
-    if not path.is_file():
-        raise ZsbrError(f"{root}: no {INFO_PATH}: not a LeRobot dataset directory")
-    try:
-        info = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ZsbrError(f"{path}: not JSON ({exc})") from exc
-    version = info.get("codebase_version")
-    if version not in VERSIONS:
-        raise ZsbrError(
-            f"{path}: LeRobot codebase_version {version!r} is not supported (zsbr reads {', '.join(VERSIONS)})"
-        )
-    return info, VERSIONS[version]
-
-
-def _jsonl(path: Path) -> list[dict]:
-    if not path.is_file():
-        raise ZsbrError(f"{path}: missing")
-    try:
-        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    except json.JSONDecodeError as exc:
-        raise ZsbrError(f"{path}: not JSON lines ({exc})") from exc
-
-
-def _parquet(path: Path, required: list[str] | None = None, optional: tuple[str, ...] = ()) -> pa.Table:
-    """The `required` columns (all if None) and those of `optional` that the file has."""
-    if not path.is_file():
-        raise ZsbrError(f"{path}: missing")
-    try:
-        file = pq.ParquetFile(path)
-        names = file.schema_arrow.names
-        missing = [c for c in required or () if c not in names]
-        if missing:
-            raise ZsbrError(f"{path}: no column(s) {missing}")
-        columns = None if required is None else [*required, *(c for c in optional if c in names and c not in required)]
-        return file.read(columns=columns)
-    except (pa.ArrowInvalid, OSError) as exc:
-        raise ZsbrError(f"{path}: not a readable Parquet file ({exc})") from exc
-
-
-def read_tasks(root: Path, version: int) -> dict[int, str]:
-    """task_index -> task text. v3.0's tasks.parquet may hold the text as a pandas index column."""
-    if version == 2:
-        return {int(row["task_index"]): row["task"] for row in _jsonl(root / "meta/tasks.jsonl")}
-    table = _parquet(root / "meta/tasks.parquet")
-    text = next((c for c in ("task", "__index_level_0__") if c in table.column_names), None)
-    if text is None or "task_index" not in table.column_names:
-        raise ZsbrError(f"{root}/meta/tasks.parquet: no task_index and task (or __index_level_0__) columns")
-    return dict(zip(table.column("task_index").to_pylist(), table.column(text).to_pylist()))
-
-
-def read_episodes(root: Path, info: dict, version: int) -> list[EpisodeMeta]:
-    data_path, video_path = (info.get("data_path"), info.get("video_path"))
-    data_path = data_path or DEFAULT_PATHS[version][0]
-    video_path = video_path or DEFAULT_PATHS[version][1]
-    video_keys = [k for k, f in info["features"].items() if f.get("dtype") == "video"]
-    episodes = _episodes_v2(root, info, data_path, video_path, video_keys) if version == 2 else \
-        _episodes_v3(root, data_path, video_path, video_keys)
-    return sorted(episodes, key=lambda e: e.index)
-
-
-def _episodes_v2(root: Path, info: dict, data_path: str, video_path: str, video_keys: list[str]) -> list[EpisodeMeta]:
-    chunks_size = info.get("chunks_size", DEFAULT_CHUNKS_SIZE)
-    episodes = []
-    for row in _jsonl(root / "meta/episodes.jsonl"):
-        if not isinstance(row, dict) or not {"episode_index", "length"} <= row.keys():
-            raise ZsbrError(f"{root}/meta/episodes.jsonl: a row without episode_index and length: {str(row)[:80]}")
-        index = int(row["episode_index"])
-        where = {"episode_chunk": index // chunks_size, "episode_index": index}
-        videos = {k: (root / video_path.format(video_key=k, **where), 0.0) for k in video_keys}
-        tasks = tuple(row.get("tasks", ()))
-        episodes.append(EpisodeMeta(index, int(row["length"]), tasks, root / data_path.format(**where), videos))
-    return episodes
-
-
-def _episodes_v3(root: Path, data_path: str, video_path: str, video_keys: list[str]) -> list[EpisodeMeta]:
-    files = sorted((root / "meta/episodes").glob("chunk-*/file-*.parquet"))
-    if not files:
-        raise ZsbrError(f"{root}: no meta/episodes/chunk-*/file-*.parquet (LeRobot v3.0 episode metadata)")
-    columns = ["episode_index", "length", "data/chunk_index", "data/file_index"]
-    columns += [f"videos/{k}/{c}" for k in video_keys for c in ("chunk_index", "file_index", "from_timestamp")]
-    episodes = []
-    for path in files:
-        for row in _parquet(path, columns, ("tasks",)).to_pylist():
-            data = data_path.format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
-            videos = {}
-            for k in video_keys:
-                chunk, file = row[f"videos/{k}/chunk_index"], row[f"videos/{k}/file_index"]
-                path = root / video_path.format(video_key=k, chunk_index=chunk, file_index=file)
-                videos[k] = (path, float(row[f"videos/{k}/from_timestamp"]))
-            tasks = tuple(row.get("tasks") or ())
-            episodes.append(EpisodeMeta(int(row["episode_index"]), int(row["length"]), tasks, root / data, videos))
-    return episodes
-
-
-def flat_names(names) -> list[str] | None:
-    """A feature's `names` as one flat list: LeRobot writes a list, a nested list or a dict of lists."""
-    if names is None:
-        return None
-    if isinstance(names, dict):
-        names = list(names.values())
-    if isinstance(names, (list, tuple)):
-        return [n for item in names for n in (flat_names(item) or [])]
-    return [str(names)]
 
 
 def step_column(key: str) -> str:
@@ -209,70 +65,6 @@ def _matrix(column: pa.ChunkedArray) -> np.ndarray:
         values = array.flatten().to_numpy(zero_copy_only=False)
         return values.reshape(n, -1) if n else values.reshape(0, 0)
     return array.to_numpy(zero_copy_only=False).reshape(n, 1)
-
-
-class Video:
-    """One open video file: frames at ascending times, decoding forward and seeking only when needed."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        try:
-            self.container = av.open(str(path))
-            self.stream = self.container.streams.video[0]
-        except (av.error.FFmpegError, IndexError) as exc:
-            raise ZsbrError(f"{path}: not a readable video ({exc})") from exc
-        self.stream.thread_type = "AUTO"
-        self._decoded = iter(())  # the decoder's frames, positioned after `_last`
-        self._last = None  # the last frame decoded
-        self._skipped = 0  # frames the last `_decode_to` passed over
-
-    def close(self) -> None:
-        self.container.close()
-
-    def frames_at(self, times: np.ndarray, where: str) -> np.ndarray:
-        """(N, H, W, 3) uint8 RGB frames: for each time, the frame within the tolerance of it."""
-        try:
-            return np.stack([self._frame_at(float(t), where) for t in times])
-        except av.error.FFmpegError as exc:
-            raise ZsbrError(f"{self.path}: {where}: cannot decode ({exc})") from exc
-
-    def _frame_at(self, t: float, where: str) -> np.ndarray:
-        last = self._last
-        if last is not None and abs(last.time - t) < TIMESTAMP_TOLERANCE_S:
-            frame = last
-        elif last is None or t < last.time or t - last.time > SEEK_AHEAD_S:
-            frame = self._seek_to(t)
-        else:
-            frame = self._decode_to(t)
-        if frame is None or abs(frame.time - t) >= TIMESTAMP_TOLERANCE_S:
-            found = "the video ends before it" if frame is None else f"the nearest frame is at {frame.time:.6f} s"
-            raise ZsbrError(
-                f"{self.path}: {where}: no frame at {t:.6f} s ({found}; tolerance {TIMESTAMP_TOLERANCE_S} s)"
-            )
-        return frame.to_ndarray(format="rgb24")
-
-    def _seek_to(self, t: float):
-        """Seek to the keyframe before t and decode on to t; from the start if the seek overshot."""
-        for offset in (t, 0.0):
-            self.container.seek(int(offset / self.stream.time_base), stream=self.stream, backward=True)
-            self._decoded = self.container.decode(self.stream)
-            self._last = None
-            frame = self._decode_to(t)
-            overshot = frame is not None and not self._skipped and frame.time > t + TIMESTAMP_TOLERANCE_S
-            if not overshot or offset == 0.0:
-                return frame
-
-    def _decode_to(self, t: float):
-        """The first frame from here on at or after t - tolerance (None at the end of the video)."""
-        self._skipped = 0
-        for frame in self._decoded:
-            if frame.time is None:
-                raise ZsbrError(f"{self.path}: a frame without a presentation time")
-            self._last = frame
-            if frame.time > t - TIMESTAMP_TOLERANCE_S:
-                return frame
-            self._skipped += 1
-        return None
 
 
 class LeRobotSource:
@@ -402,7 +194,7 @@ class LeRobotSource:
         """The episode's rows of its data file (each file read once, then split by episode_index)."""
         if meta.data_file != self._data_file:
             images = [k for k, kind in self.cameras.items() if kind == "image"]
-            table = _parquet(meta.data_file, ["episode_index", *self.step_columns, *images], OPTIONAL_COLUMNS)
+            table = read_parquet(meta.data_file, ["episode_index", *self.step_columns, *images], OPTIONAL_COLUMNS)
             episodes = table.column("episode_index").to_numpy()
             starts = np.flatnonzero(np.r_[True, episodes[1:] != episodes[:-1]]) if len(episodes) else np.array([], int)
             stops = np.r_[starts[1:], len(episodes)]
