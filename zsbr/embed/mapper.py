@@ -16,9 +16,8 @@ from zsbr.embed.reader import FRAME_KEY, WorkFrame
 from zsbr.embed.runs import drop_command
 from zsbr.errors import ZsbrError
 from zsbr.ingest.episode import float_lists
+from zsbr.models.loading import DTYPES
 
-# How far (relative to the frame's largest score) rounding may reorder candidates between runs.
-RANK_TOLERANCE = {"fp32": 1e-4, "bf16": 5e-2, "fp16": 1e-2}
 
 
 @dataclass
@@ -150,7 +149,7 @@ class EmbedMapper:
         rest = np.setdiff1d(np.arange(len(scores)), cached)
         if not len(rest):
             return
-        tolerance = RANK_TOLERANCE.get(self.detector.dtype, RANK_TOLERANCE["fp32"]) * (1 + np.abs(scores).max())
+        tolerance = DTYPES[self.detector.dtype].rank_tolerance * (1 + np.abs(scores).max())
         if scores[rest].max() > scores[cached].min() + tolerance:
             raise ZsbrError(
                 f"frame {'/'.join(map(str, frame.key))}: its {len(cached)} cached boxes of {self.detector_key} are not "

@@ -17,7 +17,27 @@ from pathlib import Path
 from zsbr.errors import ZsbrError
 from zsbr.models.tiny import TINY_MARKER
 
-DTYPES = ("fp32", "bf16", "fp16")  # fp16: for GPUs without bf16 (embed refuses it on a CPU)
+
+@dataclass(frozen=True)
+class Dtype:
+    """A dtype the models run in: its torch name, whether it is for GPUs only (embed refuses it on a
+    CPU), and how far rounding in it may reorder a frame's candidate boxes, relative to the frame's
+    largest score (embed's check of cached ranks)."""
+
+    name: str
+    torch_name: str
+    gpu_only: bool
+    rank_tolerance: float
+
+
+DTYPES = {  # the one list of model dtypes: adding one is adding a line
+    dtype.name: dtype
+    for dtype in (
+        Dtype("fp32", "float32", gpu_only=False, rank_tolerance=1e-4),
+        Dtype("bf16", "bfloat16", gpu_only=False, rank_tolerance=5e-2),
+        Dtype("fp16", "float16", gpu_only=True, rank_tolerance=1e-2),  # for GPUs without bf16
+    )
+}
 AUTO = "auto"  # --dtype auto: see choose_dtype
 DTYPE_CHOICES = (AUTO, *DTYPES)  # what --dtype takes (embed's; retrieve's adds "cache")
 REFERENCE_DTYPE = "fp32"  # the paper's figures; what auto gives on every CPU
@@ -59,7 +79,7 @@ def model_type(directory: Path, name: str, expected: tuple[str, ...]) -> str:
 def check_dtype_device(dtype: str, device: str, auto: bool = False, here: bool = True) -> None:
     """`auto`: accept "auto" (not resolved yet); `here`: a cuda device must be visible in this process
     (not so for a driver whose GPUs are on its Ray workers)."""
-    choices = DTYPE_CHOICES if auto else DTYPES
+    choices = DTYPE_CHOICES if auto else tuple(DTYPES)
     if dtype not in choices:
         raise ZsbrError(f"dtype {dtype!r}: expected one of {choices}")
     if device not in DEVICES:
@@ -154,7 +174,7 @@ def _cuda_lacks_bf16() -> bool:
 def torch_dtype(dtype: str):
     import torch
 
-    return {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[dtype]
+    return getattr(torch, DTYPES[dtype].torch_name)
 
 
 def resolve(name_or_path: str) -> ModelFiles:
