@@ -67,7 +67,7 @@ class TimedBuilder:
 
         def timed(images):
             out = embed_images(images)
-            self.done_at.append((time.time(), config.batch_size))
+            self.done_at.append((time.time(), config.frames_per_batch))
             return out
 
         clip.embed_images = timed

@@ -7,48 +7,78 @@ from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
+from zsbr.config import default_of
+from zsbr.engines import ENGINES, check_engine
 from zsbr.errors import ZsbrError
+from zsbr.flags import option
 from zsbr.frames import FrameSelection
 from zsbr.models.identity import DEFAULT_CLIP, DEFAULT_DETECTOR
+from zsbr.models.loading import DEVICES, DTYPE_CHOICES, DTYPES, check_dtype_device
+from zsbr.storage.vectors import DTYPES as VECTOR_DTYPES
 from zsbr.storage.vectors import check_dtype as check_vector_dtype
-from zsbr.models.loading import check_dtype_device
 from zsbr.storage.warehouse import check_identifier
 
-ENGINES = ("local", "ray")
 DEFAULT_BATCH_SIZE = {"cpu": 8, "cuda": 64}  # frames per batch when none is given, per device
+RAY_OPTIONS = ("address", "workers", "gpus_per_worker", "cpus_per_worker")  # read by --engine ray only
+
+
+def frames_per_batch(batch_size: int | None, device: str) -> int:
+    """`batch_size`, or where it is None the default of `device` (DEFAULT_BATCH_SIZE)."""
+    return DEFAULT_BATCH_SIZE.get(device, DEFAULT_BATCH_SIZE["cpu"]) if batch_size is None else batch_size
 
 
 @dataclass(frozen=True)
 class EmbedConfig:
-    dataset: str
-    detector: str = DEFAULT_DETECTOR  # hub name or local directory (OWL-ViT v1 or OWLv2)
-    clip: str = DEFAULT_CLIP  # hub name or local directory
-    frames: str = "last"  # frame selection: last | stride:N | all | steps:I,J,... (zsbr.frames)
-    camera: str | None = None  # None: the dataset's only camera
-    dtype: str = "auto"  # auto | fp32 | bf16 | fp16 (GPU); auto: fp32 on a CPU, bf16 on a GPU (models.choose_dtype)
-    device: str = "cpu"  # cpu | cuda
-    top_k: int = 32  # candidate boxes cached per frame
-    k_crop: int = 8  # of those, the best ones whose crops CLIP embeds
-    all_patches: bool = False  # cache every patch as a candidate (exact arbitrary queries; big)
-    vector_dtype: str | None = None  # fp32 | fp16 | int8: how cached vectors are stored; None: as already stored, else fp32
-    batch_size: int | None = None  # frames per model batch and per commit; None: DEFAULT_BATCH_SIZE of the device
-    engine: str = "local"  # local: this process | ray: a Ray Data actor pool (zsbr.embed.ray_engine)
-    address: str | None = None  # ray: the cluster to join (ray://head:10001, auto); None: start a local one
-    workers: int | None = None  # ray: actors, one model copy each; None: one per GPU share, else one per CPU
-    gpus_per_worker: float = 0.0  # ray: GPUs each actor asks for (fractional: several actors per GPU)
-    cpus_per_worker: float = 0.5  # ray: CPUs each actor asks for (1.0 starves Ray Data's reads on 2 CPUs)
+    dataset: str = option(help="dataset to embed (required unless --fill-missing-crops)")
+    detector: str = option(DEFAULT_DETECTOR, help="OWL-ViT / OWLv2 hub name or directory")
+    clip: str = option(DEFAULT_CLIP, help="CLIP hub name or directory")
+    frames: str = option("last", help="frame selection (zsbr.frames): last | stride:N | all | steps:I,J,... (default: %(default)s)")
+    camera: str | None = option(None, help="camera to embed (default: the dataset's only camera)")
+    dtype: str = option(
+        "auto", choices=DTYPE_CHOICES,
+        help="auto (default): fp32 on a CPU, whatever its instructions (bf16: --dtype bf16, a cache of its own); "
+        "bf16 on a GPU (fp16 on one without bf16); fp16 is for GPUs only (models.choose_dtype)",
+    )
+    device: str = option("cpu", choices=DEVICES, help="where the models run")
+    top_k: int = option(32, help="candidate boxes cached per frame (default %(default)s)")
+    k_crop: int = option(8, help="of those, the best boxes whose crops CLIP embeds (default %(default)s)")
+    all_patches: bool = option(False, help="cache every patch as a candidate box (exact arbitrary queries; big)")
+    vector_dtype: str | None = option(
+        None, choices=sorted(VECTOR_DTYPES),
+        help="how the cached vectors are stored: fp32 (default for a new cache) | fp16 (half the bytes) | "
+        "int8 (a quarter, with a scale per vector); a model's vectors keep the storage they started with",
+    )
+    batch_size: int | None = option(
+        None, help="frames per batch and per commit (default 8 on a CPU, 64 on a GPU)"
+    )
+    engine: str = option(
+        "local", choices=ENGINES,
+        help="local (default): this process | ray: a Ray Data actor pool (zsbr.embed.ray_engine)",
+    )
+    address: str | None = option(
+        None, help="ray: the cluster to join, e.g. ray://head:10001 or auto (default: a local one)"
+    )
+    workers: int | None = option(
+        None, help="ray: actors, one model copy each (default: one per GPU share, else one per CPU)"
+    )
+    gpus_per_worker: float = option(
+        0.0, help="ray: GPUs per actor, fractional allowed (several actors per GPU)"
+    )
+    cpus_per_worker: float = option(
+        0.5, help="ray: CPUs per actor (default %(default)s: 1.0 starves Ray Data's read tasks on 2 CPUs)"
+    )
 
     def __post_init__(self):
         check_identifier(self.dataset, "dataset name")
         object.__setattr__(self, "frames", str(self.selection))  # one spelling of each selection
-        if self.batch_size is None:  # resolved here, once: the rest reads an int
-            object.__setattr__(self, "batch_size", DEFAULT_BATCH_SIZE.get(self.device, DEFAULT_BATCH_SIZE["cpu"]))
         # Under Ray the GPUs may be the workers' only: each actor checks its own when it loads.
         check_dtype_device(self.dtype, self.device, auto=True, here=self.engine != "ray")
-        if self.dtype == "fp16" and self.device != "cuda":
-            raise ZsbrError("embed dtype 'fp16' is for GPUs (--device cuda); on a CPU use bf16 or fp32 (or auto)")
+        if self.dtype in DTYPES and DTYPES[self.dtype].gpu_only and self.device != "cuda":
+            raise ZsbrError(
+                f"embed dtype {self.dtype!r} is for GPUs (--device cuda); on a CPU use bf16 or fp32 (or auto)"
+            )
         for name in ("top_k", "batch_size"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ZsbrError(f"embed {name} = {getattr(self, name)}: must be at least 1")
         if self.vector_dtype is not None:
             check_vector_dtype(self.vector_dtype)
@@ -59,13 +89,8 @@ class EmbedConfig:
         self._check_engine()
 
     def _check_engine(self) -> None:
-        if self.engine not in ENGINES:
-            raise ZsbrError(f"embed engine {self.engine!r}: expected one of {ENGINES}")
+        check_engine("embed", self.engine, {name: getattr(self, name) != default_of(EmbedConfig, name) for name in RAY_OPTIONS})
         if self.engine == "local":
-            ray_only = {"address": None, "workers": None, "gpus_per_worker": 0.0, "cpus_per_worker": 0.5}
-            changed = [name for name, default in ray_only.items() if getattr(self, name) != default]
-            if changed:
-                raise ZsbrError(f"embed {', '.join(changed)}: options of --engine ray only")
             return
         if self.workers is not None and self.workers < 1:
             raise ZsbrError(f"embed workers = {self.workers}: must be at least 1")
@@ -79,6 +104,11 @@ class EmbedConfig:
                 "embed on Ray with GPUs needs both --device cuda and --gpus-per-worker N (e.g. 1, or 0.5 for two "
                 f"actors per GPU); got device {self.device!r}, gpus_per_worker {self.gpus_per_worker}"
             )
+
+    @cached_property
+    def frames_per_batch(self) -> int:
+        """The batch size: `batch_size`, or the device's default where it is None."""
+        return frames_per_batch(self.batch_size, self.device)
 
     @cached_property
     def selection(self) -> FrameSelection:

@@ -13,7 +13,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from zsbr.storage import db
-from zsbr.embed.config import DEFAULT_BATCH_SIZE
+from zsbr.embed.config import frames_per_batch
 from zsbr.embed.mapper import EmbedMapper
 from zsbr.embed.reader import FRAME_KEY, plan_crops
 from zsbr.embed.runner import drive
@@ -79,10 +79,10 @@ def fill_missing_crops(warehouse, requests: pa.Table, clips=None, device="cpu", 
     """Compute the crops named by `requests` (rows with REQUEST_COLUMNS) that are not cached.
 
     `clips` maps clip_key -> loaded Clip; keys not in it are loaded from the models table.
-    `batch_size` None: the device's default (DEFAULT_BATCH_SIZE).
+    `batch_size` None: the device's default (embed.config.DEFAULT_BATCH_SIZE).
     """
     started = time.perf_counter()
-    batch_size = batch_size or DEFAULT_BATCH_SIZE[device]
+    batch_size = frames_per_batch(batch_size, device)
     missing = [c for c in REQUEST_COLUMNS if c not in requests.column_names]
     if missing:
         raise ZsbrError(f"missing-crop requests lack column(s) {missing}")

@@ -182,7 +182,7 @@ def _embed(warehouse: Warehouse, config: EmbedConfig, builder, run: runs.EmbedRu
                 del detector, clip
                 counts, report = drive_ray(warehouse, plan, config, builder, need_detector, mapper_args, desc, progress)
             else:
-                counts = drive(warehouse, plan, EmbedMapper(clip, detector, **mapper_args), config.batch_size, desc, progress,
+                counts = drive(warehouse, plan, EmbedMapper(clip, detector, **mapper_args), config.frames_per_batch, desc, progress,
                                config.vector_dtype)
         except BaseException:
             _record_quietly(warehouse, run.finish("failed"))

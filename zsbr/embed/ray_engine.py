@@ -196,7 +196,7 @@ def _run(ray, warehouse, plan, config, builder, need_detector, mapper_args, desc
     logging.getLogger("ray.data").setLevel(logging.WARNING)  # not its per-dataset INFO lines
     # A block of the plan is one read task and then one actor task: at least one block per actor.
     per_worker = -(-plan.num_rows // workers)
-    rows_per_read = max(1, min(config.batch_size * READ_BATCHES_PER_TASK, per_worker))
+    rows_per_read = max(1, min(config.frames_per_batch * READ_BATCHES_PER_TASK, per_worker))
     slices = [plan.slice(start, rows_per_read) for start in range(0, plan.num_rows, rows_per_read)]
     actor_resources = {"num_cpus": config.cpus_per_worker}
     if config.gpus_per_worker:
@@ -209,7 +209,7 @@ def _run(ray, warehouse, plan, config, builder, need_detector, mapper_args, desc
             EmbedActor,
             fn_constructor_kwargs=dict(config=config, need_detector=need_detector, mapper_args=mapper_args,
                                        builder=builder, threads=max(1, int(config.cpus_per_worker))),
-            batch_size=config.batch_size, batch_format="pyarrow", compute=ray.data.ActorPoolStrategy(size=workers),
+            batch_size=config.frames_per_batch, batch_format="pyarrow", compute=ray.data.ActorPoolStrategy(size=workers),
             **actor_resources,
         )
     )
