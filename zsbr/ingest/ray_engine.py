@@ -17,7 +17,6 @@ import socket
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from zsbr.errors import ZsbrError
 from zsbr.ingest.writer import PartSummary, PartTarget, PartWriter
@@ -77,7 +76,7 @@ class IngestReport:
 
 def write_part(config, target: PartTarget, part: int, start: int, stop: int) -> PartReport:
     """A Ray task: episodes start..stop-1 of the source, written as part `part` into the staging."""
-    from zsbr.ingest import _open_reader
+    from zsbr.ingest.readers import open_reader
 
     began = time.perf_counter()
     if not target.directory.is_dir():
@@ -85,7 +84,7 @@ def write_part(config, target: PartTarget, part: int, start: int, stop: int) -> 
             f"the ingest's staging directory {target.directory} is not on {socket.gethostname()}: "
             "the warehouse must be on a filesystem every Ray node mounts at the same path"
         )
-    reader, _ = _open_reader(config)
+    reader, _ = open_reader(config)
     seconds_read = 0.0
     try:
         with PartWriter(target, part) as writer:
