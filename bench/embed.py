@@ -36,13 +36,13 @@ import torch  # noqa: E402
 from bench.baseline import add_baseline_argument, compare  # noqa: E402
 from bench.columns import format_columns  # noqa: E402
 from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
-from zsbr.storage import db, vectors  # noqa: E402
 from zsbr.embed import EmbedConfig, fill_missing_crops, run_embed  # noqa: E402
 from zsbr.embed.mapper import crop_window  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
 from zsbr.ingest import IngestConfig, ingest_source  # noqa: E402
 from zsbr.models import load_clip, load_detector  # noqa: E402
 from zsbr.models.tiny import write_random_models  # noqa: E402
+from zsbr.storage import db, vectors  # noqa: E402
 from zsbr.storage.warehouse import Warehouse  # noqa: E402
 
 OUT = ROOT / "bench" / "out"

@@ -65,12 +65,12 @@ def build_and_export(work: Path) -> dict:
     """The zsbr side: a real pipeline and its export; returns what robomimic should read."""
     sys.path.insert(0, str(ROOT))  # tests.fixtures: the robomimic fixture factory
     from tests.fixtures.robomimic import write_robomimic_hdf5
-    from zsbr.storage import db
     from zsbr.cli import main
     from zsbr.embed.config import EmbedConfig
     from zsbr.embed.job import run_embed
     from zsbr.ingest import IngestConfig, ingest_source
     from zsbr.models.tiny import write_tiny_models
+    from zsbr.storage import db
     from zsbr.storage.warehouse import Warehouse
 
     source = write_robomimic_hdf5(work / "source.hdf5", lengths=[9, 12, 8, 15, 10, 11, 13, 7], image_size=32, seed=1)

@@ -197,7 +197,7 @@ def mapped_floor(warehouse: Warehouse, n: int, q, s, f, threshold: float, seed: 
         arrays["crop_embed"] = rows("crops", start * CROPS, (start + m) * CROPS)
         floor_arithmetic(arrays, q, s, f, threshold)
         seconds += time.perf_counter() - began
-    del maps
+    maps.clear()  # unmap the files before returning
     return seconds
 
 

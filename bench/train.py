@@ -36,12 +36,12 @@ from bench.baseline import add_baseline_argument, compare  # noqa: E402
 from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
 from zsbr.ingest import IngestConfig, ingest_source  # noqa: E402
+from zsbr.storage.warehouse import Warehouse  # noqa: E402
 from zsbr.train.config import DEFAULT_CONFIG_PATH, build_config  # noqa: E402
 from zsbr.train.policy import BCRNNGMM  # noqa: E402
 from zsbr.train.selection import select  # noqa: E402
 from zsbr.train.sequences import SequenceDataset  # noqa: E402
 from zsbr.train.steps import StepsReader  # noqa: E402
-from zsbr.storage.warehouse import Warehouse  # noqa: E402
 
 
 def peak_rss_mb() -> float:

@@ -9,11 +9,13 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from tests.fixtures.models import tiny_models  # noqa: E402,F401  (session-scoped tiny CLIP/OWL-ViT/OWLv2)
-from tests.fixtures.ray_cluster import ray_cluster  # noqa: E402,F401  (session-scoped local Ray, 2 CPUs)
-from tests.fixtures.ingested import ingest_robomimic  # noqa: E402
-from zsbr.embed.config import EmbedConfig  # noqa: E402
-from zsbr.storage.warehouse import Warehouse  # noqa: E402
+from tests.fixtures.ingested import ingest_robomimic
+from zsbr.embed.config import EmbedConfig
+from zsbr.storage.warehouse import Warehouse
+
+# Fixture modules shared by the whole suite: tiny_models (session-scoped tiny CLIP/OWL-ViT/OWLv2),
+# ray_cluster (session-scoped local Ray, 2 CPUs), small_disk (a size-limited filesystem).
+pytest_plugins = ["tests.fixtures.models", "tests.fixtures.ray_cluster", "tests.fixtures.disk"]
 
 
 @pytest.fixture

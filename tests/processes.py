@@ -62,7 +62,7 @@ class Poller:
         self.command = [sys.executable, "-c", POLLER, str(warehouse.root), query, str(self.stop), str(interval)]
         self.readings: list[dict] = []
 
-    def __enter__(self) -> "Poller":
+    def __enter__(self) -> Poller:
         self.process = subprocess.Popen(self.command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         return self
 

@@ -7,8 +7,8 @@ import json
 import pyarrow as pa
 import pytest
 
-from zsbr.storage import db, schemas
 from zsbr.errors import ZsbrError
+from zsbr.storage import db, schemas
 
 
 @pytest.mark.parametrize("path", sorted(schemas.SCHEMA_DIR.glob("*.json")), ids=lambda p: p.stem)

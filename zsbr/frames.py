@@ -33,7 +33,7 @@ class FrameSelection:
     steps: tuple[int, ...] = ()
 
     @classmethod
-    def parse(cls, text: str, what: str = "frame selection") -> "FrameSelection":
+    def parse(cls, text: str, what: str = "frame selection") -> FrameSelection:
         """`what` names the option in the error (e.g. "--frames")."""
         kind, _, arg = str(text).partition(":")
         if kind in ("last", "all") and not arg:
@@ -83,7 +83,7 @@ class ScoreAggregation:
     last_n: int | None  # the window: the N latest cached frames; None = all of them
 
     @classmethod
-    def parse(cls, text: str, what: str = "frame rule") -> "ScoreAggregation":
+    def parse(cls, text: str, what: str = "frame rule") -> ScoreAggregation:
         kind, _, arg = str(text).partition(":")
         if kind == "last" and not arg:
             return cls("mean", 1)

@@ -13,7 +13,7 @@ from zsbr.errors import ZsbrError
 def import_ray():
     try:
         import ray
-        import ray.data  # noqa: F401
+        import ray.data
     except ImportError as exc:
         raise ZsbrError(
             "--engine ray needs Ray Data: pip install 'zsbr[ray]' (or 'ray[data]'); `make install` installs it"
@@ -31,7 +31,7 @@ def ray_session(address: str | None):
         ray.init(address=address, include_dashboard=False, logging_level="WARNING")
     try:
         yield ray
-    except Exception as exc:  # noqa: BLE001  (a ZsbrError raised in a worker is the one to report)
+    except Exception as exc:  # a ZsbrError raised in a worker is the one to report
         cause = zsbr_cause(exc)
         if cause is None:
             raise

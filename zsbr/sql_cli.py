@@ -13,8 +13,8 @@ import sys
 
 import duckdb
 
-from zsbr.storage import db
 from zsbr.errors import ZsbrError
+from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
 
 PROTECTED_TABLES = ("boxes", "crops", "frame_embeds", "frame_keys", "vector_files", "models", "embed_runs")
@@ -93,7 +93,7 @@ def _protected_state(con) -> dict[str, tuple]:
     return {
         table: (
             con.execute(f'SELECT count(*) FROM "{table}"').fetchall()[0][0],
-            tuple(con.execute(f"SELECT column_name, data_type FROM duckdb_columns() WHERE table_name = ?", [table]).fetchall()),
+            tuple(con.execute("SELECT column_name, data_type FROM duckdb_columns() WHERE table_name = ?", [table]).fetchall()),
         )
         for table in PROTECTED_TABLES
         if table in present

@@ -15,12 +15,12 @@ import pytest
 from tests.embed.helpers import assert_rows_close, cached, frame_image, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
 from zsbr import __version__, catalog
-from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.embed import run_embed
 from zsbr.embed.config import detector_num_patches
 from zsbr.errors import ZsbrError
 from zsbr.models import load_detector
+from zsbr.storage import db
 
 NUM_FRAMES = len(LENGTHS)  # default rule: the last frame of each episode
 PATCHES = 36  # tiny OWL: 96 px / 16 px patches

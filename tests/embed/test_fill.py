@@ -7,7 +7,6 @@ import pytest
 
 from tests.embed.helpers import assert_rows_close, cached, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
-from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.embed import fill_missing_crops, run_embed
 from zsbr.errors import ZsbrError
@@ -15,6 +14,7 @@ from zsbr.models import load_clip, load_detector
 from zsbr.retrieve.prompts import embed_task_prompts
 from zsbr.retrieve.scoring import score_cached
 from zsbr.retrieve.tasks import Task, add_task
+from zsbr.storage import db
 
 CROP_ROWS = "SELECT * FROM crops ORDER BY ALL"
 

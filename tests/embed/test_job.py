@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.embed.helpers import assert_rows_close, cached, cache_rows, frame_image, rows
+from tests.embed.helpers import assert_rows_close, cache_rows, cached, frame_image, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
 from zsbr import catalog
 from zsbr.embed import run_embed

@@ -43,6 +43,6 @@ def test_kill_9_then_rerun_loses_and_duplicates_nothing(ingested, tiny_models, t
 
     clean = ingest_robomimic(warehouse_factory("clean"), tmp_path / "clean")
     run_embed(clean, tiny_config(frames="stride:2", batch_size=1), progress=False)
-    for table, query in CACHE.items():
+    for query in CACHE.values():
         assert_rows_close(cached(ingested, query), cached(clean, query))
     assert rows(ingested, "SELECT count(*) FROM boxes")[0][0] == total * 32

@@ -6,9 +6,9 @@ import pytest
 
 from tests.evaluate.lift import write_lift_hdf5
 from tests.fixtures.ingested import ingest_file
+from zsbr.storage.warehouse import Warehouse
 from zsbr.train.config import TrainConfig, build_config
 from zsbr.train.trainer import train
-from zsbr.storage.warehouse import Warehouse
 
 
 @pytest.fixture(scope="module")

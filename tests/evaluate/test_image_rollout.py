@@ -11,11 +11,11 @@ from zsbr.evaluate.env import make_env
 from zsbr.evaluate.rollout import EvalJobConfig, evaluate
 from zsbr.sim.episode import reseed
 from zsbr.sim.render import camera_image
+from zsbr.storage.warehouse import Warehouse
 from zsbr.train import checkpoint, run_dir
 from zsbr.train.config import TrainConfig, build_config
 from zsbr.train.steps import StepsReader
 from zsbr.train.trainer import train
-from zsbr.storage.warehouse import Warehouse
 
 SIZE = 24
 

@@ -22,10 +22,10 @@ import pytest
 from tests.fixtures.ingested import ingest_file
 from tests.fixtures.lerobot import write_lerobot_v21
 from tests.fixtures.robomimic import write_robomimic_hdf5
-from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.embed.config import EmbedConfig
 from zsbr.embed.job import run_embed
+from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
 
 TASK = "green_peg"

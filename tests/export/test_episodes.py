@@ -12,10 +12,10 @@ import pyarrow.parquet as pq
 
 from tests.export.conftest import PROMPTS, TASK
 from tests.export.helpers import export
-from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.retrieve.decisions import TINY_WARNING
 from zsbr.retrieve.tasks import LIVE_TASK_NOTE, add_task, get_task
+from zsbr.storage import db
 
 
 def _retrievals(pipeline, dataset: str) -> dict[str, tuple]:

@@ -11,8 +11,8 @@ import pytest
 from tests.export.conftest import TASK, sha256
 from tests.export.helpers import MASK, assert_refused, contents, demo_order, export, mask, mask_attrs
 from tests.fixtures.robomimic import write_robomimic_hdf5, write_robosuite_raw_hdf5
-from zsbr.storage import db
 from zsbr.retrieve.decisions import TINY_WARNING
+from zsbr.storage import db
 
 FAILURE = f"{MASK}_failure"
 

@@ -18,8 +18,8 @@ from PIL import Image
 
 from tests.fixtures.lerobot import TASKS, nearest_source_frame, write_lerobot_v21
 from tests.ingest.test_bad_input import assert_rejected, run_cli
-from zsbr.storage import db
 from zsbr.ingest import IngestConfig, ingest_source
+from zsbr.storage import db
 
 SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"  # <repo>/../shared/data
 

@@ -16,9 +16,9 @@ from tests.fixtures.rlds import write_bc_z_rlds
 from tests.fixtures.robomimic import write_robomimic_hdf5
 from zsbr.errors import ZsbrError
 from zsbr.ingest import IngestConfig, ingest_source
+from zsbr.storage.warehouse import MANIFEST_FILE, PART_FILE, SOURCE_TABLES, TABLE_FILE, Warehouse, table_files
 from zsbr.train.selection import dataset_episodes
 from zsbr.train.steps import StepsReader
-from zsbr.storage.warehouse import MANIFEST_FILE, PART_FILE, SOURCE_TABLES, TABLE_FILE, Warehouse, table_files
 
 
 def read_source_table(partition, table: str) -> pa.Table:

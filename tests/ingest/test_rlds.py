@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from zsbr.storage import db
 from zsbr.ingest import IngestConfig, ingest_source
+from zsbr.storage import db
 
 
 def ingest(warehouse, path, dataset, split="train"):
@@ -46,7 +46,7 @@ def test_bc_z_frames_keep_the_source_jpeg(warehouse, bc_z_dir, bc_z_source):
     ).fetchall()
     steps = list(bc_z_source[1]["steps"])
     assert len(rows) == len(steps)
-    for (step, camera, image, fmt, height, width), source in zip(rows, steps):
+    for (_step, camera, image, fmt, height, width), source in zip(rows, steps):
         assert (camera, fmt, height, width) == ("image", "jpeg", 171, 213)
         assert image[:3] == b"\xff\xd8\xff"
         # decoding our bytes gives exactly the image tfds decodes from the shard

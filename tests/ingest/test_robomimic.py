@@ -12,8 +12,8 @@ import pytest
 from PIL import Image
 
 from tests.fixtures.robomimic import ENV_ARGS, MODEL_XML, write_robomimic_hdf5, write_robosuite_raw_hdf5
-from zsbr.storage import db
 from zsbr.ingest import IngestConfig, ingest_source
+from zsbr.storage import db
 
 
 def ingest(warehouse, path, dataset="demo", force=False, **options):
@@ -83,7 +83,7 @@ def test_every_image_obs_key_becomes_upright_png_frames(warehouse, robomimic_fil
         demo = f["data/demo_1"]
         n = len(demo["actions"])
         assert len(rows) == 2 * n
-        for episode_id, step, camera, image, fmt, height, width in rows:
+        for _episode_id, step, camera, image, fmt, height, width in rows:
             decoded = np.asarray(Image.open(io.BytesIO(image)))
             np.testing.assert_array_equal(decoded, demo[f"obs/{camera}_image"][step])
             assert (fmt, height, width) == ("png", 84, 84)

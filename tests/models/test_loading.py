@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.models import load_clip, load_detector, register, resolve_model
 from zsbr.models.tiny import TINY_MARKER, write_tiny_models
+from zsbr.storage import db
 
 
 def test_tiny_models_load_offline_and_say_they_are_tiny(tiny_models):

@@ -16,9 +16,9 @@ import pytest
 
 from tests.fixtures.ingested import ingest_file
 from tests.fixtures.robomimic import write_robomimic_hdf5
-from zsbr.storage import db
 from zsbr.embed.config import EmbedConfig
 from zsbr.embed.job import run_embed
+from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
 
 TOP_K = 16

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import pytest
 
-from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.embed import EmbedConfig, run_embed
 from zsbr.errors import ZsbrError
 from zsbr.models import loading, resolve_model
 from zsbr.retrieve.models import cache_dtype
+from zsbr.storage import db
 
 
 def test_the_cache_decides_the_dtype_and_auto_breaks_ties(cached_warehouse, tiny_models, monkeypatch, capsys):

@@ -14,8 +14,8 @@ from html.parser import HTMLParser
 import numpy as np
 from PIL import Image
 
-from zsbr.storage import db
 from zsbr.cli import main
+from zsbr.storage import db
 
 CHROMIUM_FLAGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -30,7 +30,7 @@ class Element:
     children: list = field(default_factory=list)
     text: str = ""
 
-    def all(self, tag: str, cls: str | None = None) -> list["Element"]:
+    def all(self, tag: str, cls: str | None = None) -> list[Element]:
         """Every element below this one with `tag` (and `cls` among its classes), in document order."""
         found = []
         for child in self.children:

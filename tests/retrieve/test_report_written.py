@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from html.parser import HTMLParser
 
-from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.retrieve.prompts import embed_task_prompts
 from zsbr.retrieve.scoring import score_cached
 from zsbr.retrieve.tasks import Task, add_task
+from zsbr.storage import db
 
 
 class _Page(HTMLParser):

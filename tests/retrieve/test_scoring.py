@@ -4,7 +4,7 @@ committed in two parts, frames without a crop for their best box, fp16 and int8 
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import numpy as np
 import pyarrow as pa
@@ -77,7 +77,7 @@ def write_cache(warehouse: Warehouse, rng, vector_dtype: str) -> dict:
 
 
 def register_prompts(con, rng, texts: dict[str, str]) -> dict:
-    now = datetime.now(timezone.utc)
+    now = datetime.now(UTC)
     for key, kind in ((DETECTOR, "detector"), (CLIP, "clip")):
         con.execute("INSERT INTO models VALUES (?, ?, 'test', 'test', 'sha', 'fp32', ?, 32, true, ?)", [key, kind, DIM, now])
     embeds = {}

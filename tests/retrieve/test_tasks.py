@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 
 from zsbr import catalog
-from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.tasks import Task, add_task, catalog_tasks, get_task, list_tasks, remove_task
+from zsbr.storage import db
 
 
 def task(**overrides) -> Task:

@@ -12,9 +12,9 @@ import pytest
 
 from zsbr.errors import ZsbrError
 from zsbr.sim import envs
+from zsbr.sim.envs import load_model
 from zsbr.sim.episode import run_episode
 from zsbr.sim.generate import GenerateConfig, build_env, generate
-from zsbr.sim.envs import load_model
 
 TASKS = ("nut_assembly", "can_pick", "office")
 OBJECT_POS = {"nut_assembly": "SquareNut_pos", "can_pick": "Can_pos", "office": "cube_pos"}

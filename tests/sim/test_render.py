@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from tests.fixtures.ingested import ingest_file
-from zsbr.storage.atomic import TMP_MARK
 from zsbr.cli import main
 from zsbr.errors import ZsbrError
 from zsbr.sim import envs
@@ -16,6 +15,7 @@ from zsbr.sim.episode import observe
 from zsbr.sim.generate import GenerateConfig, build_env
 from zsbr.sim.policies import make_policy
 from zsbr.sim.render import RenderConfig, render_file, render_state
+from zsbr.storage.atomic import TMP_MARK
 
 LIVE_STEPS = 12
 

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from zsbr.storage.atomic import TMP_MARK
-from zsbr.storage import db
 from zsbr.cli import main
 from zsbr.sim.recorded import AssetMap
+from zsbr.storage import db
+from zsbr.storage.atomic import TMP_MARK
 from zsbr.storage.warehouse import Warehouse
 
 SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"  # <repo>/../shared/data

@@ -15,6 +15,8 @@ import torch
 from tests.fixtures.ingested import ingest_file
 from tests.train.test_resume import assert_same_run
 from zsbr.cli import main
+from zsbr.sim.generate import GenerateConfig, generate
+from zsbr.storage.warehouse import Warehouse
 from zsbr.train import run_dir
 from zsbr.train.behavior_retrieval import SCORES_FILE, STATS_FILE, VAE_FILE, retrieve
 from zsbr.train.config import DEFAULT_CONFIG_PATH, TrainConfig, build_config
@@ -22,8 +24,6 @@ from zsbr.train.mixture import Mixture
 from zsbr.train.sequences import SequenceDataset
 from zsbr.train.steps import StepsReader
 from zsbr.train.trainer import resume, train
-from zsbr.sim.generate import GenerateConfig, generate
-from zsbr.storage.warehouse import Warehouse
 
 OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
 COPY_NOISE = 0.05  # std added to the copies' observations and actions

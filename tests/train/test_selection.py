@@ -5,8 +5,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from tests.train.conftest import DATASET, LENGTHS
-from zsbr.storage import db
 from zsbr.errors import ZsbrError
+from zsbr.storage import db
 from zsbr.train.selection import select
 from zsbr.train.steps import StepsReader
 
@@ -16,7 +16,7 @@ SUCCESSES = sorted(f"demo_{i}" for i in range(0, len(LENGTHS), 2))
 
 def _write_retrievals(warehouse, task, retrieved: dict[str, bool]):
     con = db.connect(warehouse)
-    now = dt.datetime.now(dt.timezone.utc)
+    now = dt.datetime.now(dt.UTC)
     con.executemany(
         "INSERT INTO retrievals (task, dataset, episode_id, margin, detected, retrieved, detector_key, clip_key, "
         "computed_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",

@@ -16,7 +16,7 @@ from tests.embed.helpers import assert_rows_close, cached, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
 from tests.processes import run_zsbr, wait_for_progress, zsbr_command
 from tests.warehouse.conftest import BIG_COUNTS
-from zsbr.embed import EmbedConfig, run_embed
+from zsbr.embed import run_embed
 from zsbr.storage.warehouse import STAGING_DIR, Warehouse
 
 CACHE = {t: f"SELECT * FROM {t} ORDER BY ALL" for t in ("boxes", "crops", "frame_embeds")}

@@ -11,7 +11,7 @@ import json
 
 import pytest
 
-from tests.fixtures.disk import fill, small_disk  # noqa: F401  (the fixture)
+from tests.fixtures.disk import fill
 from tests.fixtures.robomimic import write_robomimic_hdf5
 from tests.processes import run_zsbr
 from zsbr.storage.warehouse import STAGING_DIR

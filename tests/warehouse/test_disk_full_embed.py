@@ -9,7 +9,7 @@ import shutil
 
 import pytest
 
-from tests.fixtures.disk import fill, small_disk  # noqa: F401  (the fixture)
+from tests.fixtures.disk import fill
 from tests.fixtures.ingested import LENGTHS
 from tests.processes import run_zsbr
 

@@ -11,9 +11,9 @@ import pytest
 
 from tests.embed.helpers import rows
 from tests.processes import run_zsbr
-from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.report import render_report
+from zsbr.storage import db
 from zsbr.storage.warehouse import FORMAT_VERSION, Warehouse
 
 V1 = Path(__file__).resolve().parents[1] / "fixtures" / "warehouse_v1"

@@ -12,7 +12,6 @@ from dataclasses import dataclass
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from zsbr.storage import db
 from zsbr.embed.config import frames_per_batch
 from zsbr.embed.mapper import EmbedMapper
 from zsbr.embed.reader import FRAME_KEY, plan_crops
@@ -20,6 +19,7 @@ from zsbr.embed.runner import drive
 from zsbr.errors import ZsbrError
 from zsbr.models import load_clip
 from zsbr.retrieve.scoring import score_cached
+from zsbr.storage import db
 from zsbr.storage.warehouse import check_identifier
 
 REQUEST_COLUMNS = (*FRAME_KEY, "detector_key", "rank", "clip_key")

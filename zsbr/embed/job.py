@@ -18,7 +18,6 @@ from collections import Counter
 from dataclasses import dataclass, field, replace
 
 from zsbr import catalog
-from zsbr.storage import db
 from zsbr.embed import runs
 from zsbr.embed.config import EmbedConfig, detector_num_patches
 from zsbr.embed.frames import selected_frames_sql
@@ -27,6 +26,7 @@ from zsbr.embed.reader import plan_embed
 from zsbr.embed.runner import drive
 from zsbr.errors import ZsbrError
 from zsbr.models import choose_dtype, dtype_note, load_clip, load_detector, register, resolve_model
+from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
 
 TINY_WARNING = "WARNING: tiny random-weight models: every score made from this cache is meaningless"
@@ -203,5 +203,5 @@ def _record_quietly(warehouse: Warehouse, run: runs.EmbedRun) -> None:
     try:
         with db.write(warehouse) as con:
             runs.record(con, run)
-    except Exception:  # noqa: BLE001  (the original error is the one to report)
+    except Exception:  # the original error is the one to report
         pass

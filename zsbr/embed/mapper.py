@@ -11,13 +11,12 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-from zsbr.storage.cache import CACHE_TABLES, row_schema
 from zsbr.embed.reader import FRAME_KEY, WorkFrame
 from zsbr.embed.runs import drop_command
 from zsbr.errors import ZsbrError
 from zsbr.ingest.episode import float_lists
 from zsbr.models.loading import DTYPES
-
+from zsbr.storage.cache import CACHE_TABLES, row_schema
 
 
 @dataclass

@@ -31,7 +31,7 @@ class WorkFrame:
     """One frame to work on, with its image decoded."""
 
     key: tuple  # (dataset, episode_id, step_index, camera)
-    image: "object"  # PIL.Image in RGB
+    image: object  # PIL.Image in RGB
     needs_boxes: bool  # fewer boxes cached than wanted
     needs_frame_embed: bool
     crop_ranks: list[int]  # cached boxes whose crop embedding is missing ...

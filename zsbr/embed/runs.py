@@ -17,11 +17,11 @@ import hashlib
 import json
 import uuid
 from dataclasses import dataclass, field, fields
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 from zsbr import __version__
-from zsbr.storage import db
 from zsbr.errors import ZsbrError
+from zsbr.storage import db
 
 OBJECTNESS = "objectness"
 STATUSES = ("started", "done", "failed")
@@ -35,7 +35,7 @@ class Ranking:
     prompts: tuple[str, ...] | None = None
 
     @classmethod
-    def of(cls, detector_key: str, prompts) -> "Ranking":
+    def of(cls, detector_key: str, prompts) -> Ranking:
         """OWLv2 (model_key family owlv2) ranks by objectness; OWL-ViT v1 by `prompts`."""
         if detector_key.startswith("owlv2:"):
             return cls(OBJECTNESS)
@@ -78,7 +78,7 @@ class EmbedRun:
     boxes_written: int | None = None
     crops_written: int | None = None
     frame_embeds_written: int | None = None
-    started_at: datetime | None = field(default_factory=lambda: datetime.now(timezone.utc))
+    started_at: datetime | None = field(default_factory=lambda: datetime.now(UTC))
     finished_at: datetime | None = None
     zsbr_version: str | None = __version__
     run_id: str = field(default_factory=lambda: uuid.uuid4().hex)
@@ -87,9 +87,9 @@ class EmbedRun:
     def ranked_by(self) -> Ranking:
         return Ranking(self.ranking, None if self.ranking_prompts is None else tuple(self.ranking_prompts))
 
-    def finish(self, status: str, counts: dict | None = None) -> "EmbedRun":
+    def finish(self, status: str, counts: dict | None = None) -> EmbedRun:
         self.status = status
-        self.finished_at = datetime.now(timezone.utc)
+        self.finished_at = datetime.now(UTC)
         if counts is not None:
             self.boxes_written = counts.get("boxes", 0)
             self.crops_written = counts.get("crops", 0)

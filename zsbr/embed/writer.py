@@ -16,8 +16,8 @@ import time
 
 import pyarrow as pa
 
-from zsbr.storage import cache, db
 from zsbr.embed.mapper import CACHE_TABLES, EmbedRows
+from zsbr.storage import cache, db
 from zsbr.storage.warehouse import Warehouse
 
 MAX_QUEUED_BATCHES = 4  # the runner waits when this many batches wait for a commit (bounded memory)
@@ -43,7 +43,7 @@ class CacheWriter:
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._commit_loop, name="zsbr-commit", daemon=True)
 
-    def __enter__(self) -> "CacheWriter":
+    def __enter__(self) -> CacheWriter:
         self._thread.start()
         return self
 

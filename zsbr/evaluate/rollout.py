@@ -111,14 +111,13 @@ def rollout(env, agent: Agent, seed: int, horizon: int, frames: list | None = No
     env.reset()
     agent.reset(seed)
     total_reward, success, steps = 0.0, False, 0
-    for steps in range(1, horizon + 1):
+    while steps < horizon and not success:
+        steps += 1
         _, reward, _, _ = env.step(agent.act(policy_observation(env, agent.obs_keys, agent.image_shapes)))
         total_reward += float(reward)
         if frames is not None:
             frames.append(env.sim.render(camera_name=VIDEO_CAMERA, width=VIDEO_SIZE, height=VIDEO_SIZE)[::-1])
-        if env._check_success():
-            success = True
-            break
+        success = bool(env._check_success())
     return {"success": success, "steps": steps, "return": total_reward, "outcome": trial_outcome(env)}
 
 

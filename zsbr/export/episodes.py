@@ -17,8 +17,8 @@ import csv
 import json
 from pathlib import Path
 
-from zsbr.storage.atomic import atomic_output
 from zsbr.export.reader import RetrievalExport
+from zsbr.storage.atomic import atomic_output
 
 FORMAT = "zsbr-episodes"
 FORMAT_VERSION = 1

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from zsbr.storage.atomic import atomic_output
 from zsbr.export.reader import RetrievalExport
+from zsbr.storage.atomic import atomic_output
 
 METADATA_KEY = b"zsbr"
 

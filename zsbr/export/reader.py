@@ -9,16 +9,16 @@ retrieval written before that record (warehouse format 2) exports the task as it
 from __future__ import annotations
 
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import pyarrow as pa
 import pyarrow.compute as pc
 
 import zsbr
-from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.decisions import TINY_WARNING, Decisions, read_decisions
 from zsbr.retrieve.tasks import LIVE_TASK_NOTE, Task, decided_task
+from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
 
 # episodes columns not exported: the key (already there) and model_file, the MJCF XML kept to
@@ -69,7 +69,7 @@ class RetrievalExport:
             "count_scored": self.rows.num_rows,
             "count_retrieved": pc.sum(self.rows["retrieved"]).as_py() or 0,
             "computed_at": pc.max(self.rows["computed_at"]).as_py().isoformat(),
-            "exported_at": datetime.now(timezone.utc).isoformat(),
+            "exported_at": datetime.now(UTC).isoformat(),
             "zsbr_version": zsbr.__version__,
         }
 

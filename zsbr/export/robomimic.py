@@ -25,11 +25,11 @@ import h5py
 import numpy as np
 
 from zsbr.errors import ZsbrError
-from zsbr.storage.atomic import atomic_output, exclusive
 from zsbr.export.config import ExportConfig
 from zsbr.export.reader import RetrievalExport
 from zsbr.ingest.robomimic import RobomimicSource
 from zsbr.retrieve.decisions import TINY_WARNING
+from zsbr.storage.atomic import atomic_output, exclusive
 
 
 @dataclass(frozen=True)

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.models import ModelRef, choose_dtype, load_clip, load_detector, resolve_model
+from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
 
 CACHE_DTYPE = "cache"  # --dtype cache: the dtype the dataset's cache was made in (cache_dtype)

@@ -7,7 +7,7 @@ ensembling of several prompts per role happens in SQL (sql/cache/task_prompt_emb
 from __future__ import annotations
 
 import contextlib
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 from zsbr.storage.db import insert, transaction
 
@@ -30,7 +30,7 @@ def embed_prompts(con, model_key: str, texts: list[str], encode) -> int:
         return 0
     with _one_thread():
         vectors = encode(missing)
-    now = datetime.now(timezone.utc)
+    now = datetime.now(UTC)
     rows = [
         {"model_key": model_key, "text": text, "text_embed": vector.tolist(), "created_at": now}
         for text, vector in zip(missing, vectors)

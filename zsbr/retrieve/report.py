@@ -18,10 +18,10 @@ import io
 import math
 from pathlib import Path
 
-from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.metrics import retrieval_metrics
 from zsbr.retrieve.retrieve import tiny_models
+from zsbr.storage.atomic import atomic_output
 
 _GALLERY_SQL = """
 WITH decisions AS (

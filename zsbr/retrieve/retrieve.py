@@ -11,15 +11,15 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
-from zsbr.storage import db, schemas
-from zsbr.storage.db import insert, transaction
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.models import retrieval_models
 from zsbr.retrieve.prompts import embed_task_prompts
 from zsbr.retrieve.scoring import score_task
 from zsbr.retrieve.tasks import Task, get_task, sync_catalog
+from zsbr.storage import db, schemas
+from zsbr.storage.db import insert, transaction
 from zsbr.storage.warehouse import Warehouse, check_identifier
 
 _EPISODE_SCORES = """
@@ -165,7 +165,7 @@ def write_retrievals(con, task: Task, dataset: str) -> int:
     (retrievals has no key index: inserting a million rows through one cost seconds, and the
     replacement of a (task, dataset) whole keeps its rows unique. bench/README.md.)
     """
-    now = datetime.now(timezone.utc)
+    now = datetime.now(UTC)
     decided = [name for name in schemas.load("retrievals").names if name != "computed_at"]
     decided_by = {"task": task.name, "dataset": dataset, "definition": json.dumps(task.definition()),
                   "computed_at": now}

@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, fields
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from functools import cached_property
 
 from zsbr import catalog
-from zsbr.storage import schemas
-from zsbr.storage.db import insert, transaction
 from zsbr.errors import ZsbrError
 from zsbr.frames import ScoreAggregation
+from zsbr.storage import schemas
+from zsbr.storage.db import insert, transaction
 from zsbr.storage.warehouse import check_identifier
 
 CROPS = ("box", "whole")
@@ -120,7 +120,7 @@ def catalog_tasks() -> dict[str, Task]:
 
 def _write(con, tasks: list[Task]) -> None:
     """Upsert rows; a row already there keeps its created_at."""
-    now = datetime.now(timezone.utc)
+    now = datetime.now(UTC)
     columns = [n for n in schemas.load("tasks").names if n not in ("name", "created_at")]
     updates = ", ".join(f'"{c}" = excluded."{c}"' for c in columns)
     insert(con, "tasks", [{**t.row(), "created_at": now} for t in tasks], f"ON CONFLICT (name) DO UPDATE SET {updates}")

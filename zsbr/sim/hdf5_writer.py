@@ -17,8 +17,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from zsbr.storage.atomic import atomic_output
 from zsbr.sim.episode import Episode
+from zsbr.storage.atomic import atomic_output
 
 
 def demo_name(index: int) -> str:
@@ -44,7 +44,7 @@ class RobomimicWriter:
         self.labels: dict[str, bool] = {}
         self.file: h5py.File | None = None
 
-    def __enter__(self) -> "RobomimicWriter":
+    def __enter__(self) -> RobomimicWriter:
         with contextlib.ExitStack() as stack:
             tmp_path = stack.enter_context(atomic_output(self.path))
             self.file = stack.enter_context(h5py.File(tmp_path, "w"))

@@ -26,10 +26,10 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
 from zsbr.frames import FrameSelection
 from zsbr.sim import envs, recorded
+from zsbr.storage.atomic import atomic_output
 
 RENDER_ATTR = "zsbr_render_config"
 

@@ -28,7 +28,12 @@ from pathlib import Path
 from zsbr.errors import ZsbrError
 from zsbr.storage import faults, vectors
 from zsbr.storage.warehouse import (
-    MANIFEST_FILE, READABLE_PARTITION_VERSIONS, SOURCE_TABLES, SOURCES_DIR, TABLE_FILES, Warehouse,
+    MANIFEST_FILE,
+    READABLE_PARTITION_VERSIONS,
+    SOURCE_TABLES,
+    SOURCES_DIR,
+    TABLE_FILES,
+    Warehouse,
 )
 
 PARQUET_MAGIC = b"PAR1"

@@ -32,10 +32,15 @@ import duckdb
 import pyarrow as pa
 
 from zsbr import resources
-from zsbr.storage import check, faults, migrations, schemas
 from zsbr.errors import ZsbrError
+from zsbr.storage import check, faults, migrations, schemas
 from zsbr.storage.warehouse import (
-    FORMAT_VERSION, NOTICE_AFTER_S, SOURCE_TABLES, Warehouse, lock_timeout_s, table_files,
+    FORMAT_VERSION,
+    NOTICE_AFTER_S,
+    SOURCE_TABLES,
+    Warehouse,
+    lock_timeout_s,
+    table_files,
 )
 
 SQL_DIR = resources.sql_dir()
