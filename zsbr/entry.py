@@ -4,6 +4,7 @@ A ZsbrError (an error the user can fix) is one line on stderr and exit code 2; C
 and 130. So is a fault of the machine, wherever it surfaced (zsbr.storage.faults: a full disk,
 memory running out, a damaged database file): one line naming the file or limit and what to do,
 exit code 2. Anything else is a bug in zsbr: its traceback, then a line saying so, and exit code 1.
+The library's warnings (zsbr.log) are shown on stderr while it runs.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import sys
 import traceback
 
 from zsbr.errors import ZsbrError
+from zsbr.log import show_warnings
 
 
 def entry_point(prog: str):
@@ -21,6 +23,7 @@ def entry_point(prog: str):
     def decorate(main):
         @functools.wraps(main)
         def run(*args, **kwargs) -> int:
+            show_warnings()
             try:
                 return int(main(*args, **kwargs) or 0)
             except ZsbrError as exc:

@@ -126,7 +126,9 @@ def test_a_run_made_with_another_spec_is_not_reused(tmp_path, capsys):
     assert main(["experiment", str(path), "--preset", "small", *_folders(tmp_path)]) == 0
     path.write_text(ONE_CELL.replace("steps = 400", "steps = 4"))
     assert main(["experiment", str(path), "--preset", "small", *_folders(tmp_path)]) == 2
-    assert "trained with another run.steps: rerun with --force t/can_pick/all" in capsys.readouterr().err
-    assert main(["experiment", str(path), "--preset", "small", "--force", "t/can_pick/all", *_folders(tmp_path)]) == 0
     run = tmp_path / "runs" / "resume" / "small" / "t" / "can_pick" / "all" / "d0_t0"
+    err = capsys.readouterr().err
+    assert f"experiment: {run}: {run} was trained with another run.steps" in err  # logged as the run fails
+    assert "trained with another run.steps: rerun with --force t/can_pick/all" in err
+    assert main(["experiment", str(path), "--preset", "small", "--force", "t/can_pick/all", *_folders(tmp_path)]) == 0
     assert json.loads((run / run_dir.SUMMARY_FILE).read_text())["steps"] == 4

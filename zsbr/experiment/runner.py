@@ -7,19 +7,22 @@ others: the results say which are missing, and the experiment exits non-zero.
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import shutil
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from zsbr import log
 from zsbr.errors import ZsbrError
 from zsbr.experiment import results, stages
 from zsbr.experiment.config import load
 from zsbr.experiment.plan import Plan
 from zsbr.storage.warehouse import Warehouse
+
+_log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -118,10 +121,10 @@ def _train_all(warehouse: Warehouse, plan: Plan, runs: list, workers: int, progr
                 _say(stages.train_and_evaluate(str(warehouse.root), run, plan, progress))
             except ZsbrError as exc:
                 failed.append(f"{run.out}: {exc}")
-                print(f"experiment: {run.out}: {exc}", file=sys.stderr, flush=True)
+                _log.error(f"experiment: {run.out}: {exc}")
         return failed
     context = multiprocessing.get_context("spawn")  # torch, MuJoCo and DuckDB must not be forked
-    with ProcessPoolExecutor(workers, mp_context=context) as pool:
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=log.show_warnings) as pool:
         futures = {pool.submit(stages.train_and_evaluate, str(warehouse.root), run, plan, False): run for run in runs}
         for future in as_completed(futures):
             run = futures[future]
@@ -129,5 +132,5 @@ def _train_all(warehouse: Warehouse, plan: Plan, runs: list, workers: int, progr
                 _say(future.result())
             except ZsbrError as exc:
                 failed.append(f"{run.out}: {exc}")
-                print(f"experiment: {run.out}: {exc}", file=sys.stderr, flush=True)
+                _log.error(f"experiment: {run.out}: {exc}")
     return failed
