@@ -6,7 +6,7 @@ from pathlib import Path
 
 from zsbr.errors import ZsbrError
 from zsbr.train import run_dir
-from zsbr.train.selection import TINY_WARNING
+from zsbr.retrieve.decisions import TINY_WARNING
 
 COLUMNS = ("run", "selection", "episodes", "retrieval acc", "train steps", "success rate [95% CI]", "trials")
 

@@ -13,12 +13,12 @@ from pathlib import Path
 from zsbr import resources
 from zsbr.config import build, read_file
 from zsbr.errors import ZsbrError
+from zsbr.retrieve.tasks import CROPS
 from zsbr.sim.envs import SIM_TASKS
 from zsbr.storage.warehouse import check_identifier
+from zsbr.train.methods import NAMES
 
-METHODS = ("all", "success_only", "retrieved", "behavior_retrieval")
 COLUMNS = ("accuracy", "success")
-CROPS = ("box", "whole")
 
 
 def _fail(where: str, message: str):
@@ -104,7 +104,7 @@ class ModelSpec:
 @dataclass(frozen=True)
 class RowSpec:
     name: str
-    method: str  # all | success_only | retrieved | behavior_retrieval
+    method: str  # a training selection of zsbr.train.methods: all | success_only | retrieved | behavior_retrieval
     models: str | None = None  # retrieved: a [models.X] pair
     crop: str = "box"  # retrieved: box (the method) | whole (CLIP on the whole frame, the ablation)
     paper_accuracy: dict[str, float] = field(default_factory=dict)  # group -> the paper's figure
@@ -245,8 +245,8 @@ def _row(where: str, spec, models: dict, columns: tuple[str, ...]) -> RowSpec:
     row = build(RowSpec, spec, f"experiment {where}")
     where = f"{where} {row.name!r}"
     check_identifier(row.name, "row name")
-    if row.method not in METHODS:
-        _fail(where, f"method {row.method!r}: expected one of {list(METHODS)}")
+    if row.method not in NAMES:
+        _fail(where, f"method {row.method!r}: expected one of {list(NAMES)}")
     if row.method == "retrieved":
         if row.models not in models:
             _fail(where, f"models {row.models!r} is not a [models] pair (pairs: {sorted(models)})")

@@ -196,3 +196,25 @@ def select(warehouse: Warehouse, config: TrainConfig, retrieval: Retrieval) -> S
         task_part=select_episodes(warehouse, config.task_data, "all"),
         behavior_retrieval=retrieval.stats,
     )
+
+
+class BehaviorRetrieval:
+    """The training method `behavior_retrieval` (zsbr.train.methods): the VAE is trained and the prior
+    scored before the run directory is written, kept in RUN/behavior_retrieval/, read back on resume."""
+
+    def __init__(self, config: TrainConfig):
+        self.config = config
+        self.retrieval: Retrieval | None = None
+
+    def prepare(self, warehouse: Warehouse, progress: bool) -> None:
+        self.retrieval = retrieve(warehouse, self.config, progress)
+
+    def restore(self, run: Path) -> None:
+        """The run's own retrieval, not a new VAE."""
+        self.retrieval = Retrieval.load(run / run_dir.BEHAVIOR_RETRIEVAL_DIR)
+
+    def select(self, warehouse: Warehouse) -> Selection:
+        return select(warehouse, self.config, self.retrieval)
+
+    def save(self, run: Path) -> None:
+        self.retrieval.save(run / run_dir.BEHAVIOR_RETRIEVAL_DIR)

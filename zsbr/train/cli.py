@@ -6,18 +6,15 @@ from __future__ import annotations
 from pathlib import Path
 
 from zsbr.errors import ZsbrError
-from zsbr.train.config import DEFAULT_CONFIG_PATH, SELECTIONS
+from zsbr.flags import add_flags
+from zsbr.train.config import DEFAULT_CONFIG_PATH, TrainConfig
 
 RUN_OPTIONS = ("dataset", "selection", "task", "task_data", "config")  # a resumed run keeps its own
 
 
 def register(subparsers, common) -> None:
     parser = subparsers.add_parser("train", parents=[common], help="train a BC-RNN-GMM policy on selected episodes")
-    parser.add_argument("--dataset", help="dataset name given at ingest")
-    parser.add_argument("--selection", choices=SELECTIONS, help="which episodes to train on")
-    parser.add_argument("--task", help="retrieval task (for --selection retrieved)")
-    parser.add_argument("--task-data", metavar="DATASET",
-                        help="dataset of expert task demos (for --selection behavior_retrieval; not part of --dataset)")
+    add_flags(parser, TrainConfig, ("dataset", "selection", "task", "task_data"), optional=True)  # not with --resume
     parser.add_argument("--config", type=Path, help=f"TOML/JSON config (default: {DEFAULT_CONFIG_PATH})")
     target = parser.add_mutually_exclusive_group(required=True)
     target.add_argument("--out", type=Path, help="new run directory")

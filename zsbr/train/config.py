@@ -17,10 +17,12 @@ from zsbr import config as config_files
 from zsbr import resources
 from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
+from zsbr.flags import option, spelling
 from zsbr.storage.warehouse import check_identifier
+from zsbr.train.methods import METHODS, NAMES
 
-SELECTIONS = ("all", "success_only", "retrieved", "behavior_retrieval")
 DEFAULT_CONFIG_PATH = resources.train_config_path("bc_rnn_gmm")
+NEEDED_BY = {method.needs: method.name for method in METHODS.values() if method.needs}  # field -> its method
 
 
 def _require(condition: bool, message: str) -> None:
@@ -165,10 +167,13 @@ class BehaviorRetrievalConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    dataset: str
-    selection: str
-    task: str | None = None  # the retrieval task, for --selection retrieved
-    task_data: str | None = None  # the expert demonstrations (a dataset), for --selection behavior_retrieval
+    dataset: str = option(help="dataset name given at ingest")
+    selection: str = option(choices=NAMES, help="which episodes to train on (zsbr.train.methods)")
+    task: str | None = option(None, help="retrieval task (for --selection retrieved)")
+    task_data: str | None = option(
+        None, metavar="DATASET",
+        help="dataset of expert task demos (for --selection behavior_retrieval; not part of --dataset)",
+    )
     data: DataConfig = field(default_factory=DataConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -178,19 +183,19 @@ class TrainConfig:
 
     def __post_init__(self):
         check_identifier(self.dataset, "dataset name")
-        _require(self.selection in SELECTIONS, f"selection {self.selection!r} is not one of {SELECTIONS}")
-        if self.selection == "retrieved":
-            _require(self.task is not None, "--selection retrieved needs --task")
+        _require(self.selection in METHODS, f"selection {self.selection!r} is not one of {NAMES}")
+        for name, owner in NEEDED_BY.items():  # what one method needs, the others must leave unset
+            flag = spelling(name)
+            if METHODS[self.selection].needs == name:
+                _require(getattr(self, name) is not None, f"--selection {self.selection} needs {flag}")
+            else:
+                _require(getattr(self, name) is None, f"{flag} applies to --selection {owner} only, not {self.selection}")
+        if self.task is not None:
             check_identifier(self.task, "task name")
-        else:
-            _require(self.task is None, f"--task applies to --selection retrieved only, not {self.selection}")
-        if self.selection == "behavior_retrieval":
-            _require(self.task_data is not None, "--selection behavior_retrieval needs --task-data (a dataset of expert demos)")
+        if self.task_data is not None:
             check_identifier(self.task_data, "task data name")
             _require(self.task_data != self.dataset, f"--task-data {self.task_data!r} is the prior dataset itself; "
                      "the task demos must be a separate dataset")
-        else:
-            _require(self.task_data is None, f"--task-data applies to --selection behavior_retrieval only, not {self.selection}")
 
     @property
     def rnn_reset_every(self) -> int:

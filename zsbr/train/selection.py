@@ -1,4 +1,5 @@
-"""Which episodes a run trains on: all, the ground-truth successes, or what a retrieval chose.
+"""Which episodes a run trains on: all, the ground-truth successes, or what a retrieval chose (the
+training methods of zsbr.train.methods that choose whole episodes).
 
 Episodes are read from the dataset's episodes.parquet files; retrieval decisions from the
 `retrievals` table in zsbr.duckdb (opened read-only). The trainer sees only the result.
@@ -8,13 +9,15 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import pyarrow.dataset as pads
 
-from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.retrieve.decisions import TINY_WARNING, read_decisions
+from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
+from zsbr.train import methods
 
 
 @dataclass
@@ -95,16 +98,65 @@ def retrieval_decisions(warehouse: Warehouse, task: str, dataset: str) -> tuple[
 
 
 def select(warehouse: Warehouse, dataset: str, selection: str, task: str | None = None) -> Selection:
+    """The episodes of `dataset` that the whole-episode method `selection` (an EpisodeSelection of
+    zsbr.train.methods: all, success_only, retrieved) chooses."""
+    chooser = methods.method(selection).load()
+    if not issubclass(chooser, EpisodeSelection):
+        raise ZsbrError(f"selection {selection!r} does not choose whole episodes")
     episodes = {row["episode_id"]: row for row in dataset_episodes(warehouse, dataset)}
-    retrieval = None
-    if selection == "all":
-        chosen = list(episodes)
-    elif selection == "success_only":
+    chosen, retrieval = chooser.choose(warehouse, dataset, episodes, task)
+    return of_episodes(dataset, selection, episodes, chosen, task, retrieval)
+
+
+class EpisodeSelection:
+    """A training method that trains on whole episodes of the run's dataset, which `choose` picks:
+    nothing to prepare before the run or to keep beside it (see zsbr.train.methods)."""
+
+    def __init__(self, config):
+        self.config = config
+
+    def prepare(self, warehouse: Warehouse, progress: bool) -> None:
+        """Nothing to do before the run directory is written."""
+
+    def restore(self, run: Path) -> None:
+        """Nothing to read back from a resumed run: the episodes are chosen again (and checked)."""
+
+    def save(self, run: Path) -> None:
+        """Nothing to keep beside the run but its selection.json."""
+
+    def select(self, warehouse: Warehouse) -> Selection:
+        return select(warehouse, self.config.dataset, self.config.selection, self.config.task)
+
+    @staticmethod
+    def choose(warehouse: Warehouse, dataset: str, episodes: dict[str, dict], task: str | None) -> tuple[list, dict | None]:
+        """The chosen episode ids among `episodes` (episode_id -> its row), and what decided them."""
+        raise NotImplementedError
+
+
+class AllEpisodes(EpisodeSelection):
+    """Every episode of the dataset."""
+
+    @staticmethod
+    def choose(warehouse, dataset, episodes, task):
+        return list(episodes), None
+
+
+class SuccessOnly(EpisodeSelection):
+    """The episodes labelled successful (the oracle baseline)."""
+
+    @staticmethod
+    def choose(warehouse, dataset, episodes, task):
         unlabelled = [e for e, row in episodes.items() if row["success_label"] is None]
         if len(unlabelled) == len(episodes):
             raise ZsbrError(f"dataset {dataset!r} has no success labels: --selection success_only needs them")
-        chosen = [e for e, row in episodes.items() if row["success_label"]]
-    elif selection == "retrieved":
+        return [e for e, row in episodes.items() if row["success_label"]], None
+
+
+class Retrieved(EpisodeSelection):
+    """The episodes a retrieval task chose (the `retrievals` table), with its accuracy where labelled."""
+
+    @staticmethod
+    def choose(warehouse, dataset, episodes, task):
         decisions, models = retrieval_decisions(warehouse, task, dataset)
         unknown = sorted(set(decisions) - set(episodes))
         if unknown:
@@ -113,10 +165,7 @@ def select(warehouse: Warehouse, dataset: str, selection: str, task: str | None 
                 f"(e.g. {unknown[0]!r}): the retrieval is stale, rerun it"
             )
         chosen = [e for e, retrieved in decisions.items() if retrieved]
-        retrieval = {**retrieval_quality(decisions, episodes), **models}
-    else:
-        raise ZsbrError(f"unknown selection {selection!r}")
-    return of_episodes(dataset, selection, episodes, chosen, task, retrieval)
+        return chosen, {**retrieval_quality(decisions, episodes), **models}
 
 
 def of_episodes(dataset: str, selection: str, episodes: dict[str, dict], chosen: list[str], task: str | None = None,

@@ -24,17 +24,17 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
-from zsbr.train import behavior_retrieval, checkpoint, run_dir
-from zsbr.train.behavior_retrieval import Retrieval
+from zsbr.retrieve.decisions import TINY_WARNING
+from zsbr.storage.atomic import atomic_output
+from zsbr.storage.warehouse import Warehouse
+from zsbr.train import checkpoint, methods, run_dir
 from zsbr.train.config import TrainConfig, with_bounds
 from zsbr.train.mixture import Mixture
 from zsbr.train.policy import BCRNNGMM
-from zsbr.train.selection import TINY_WARNING, Selection, select
+from zsbr.train.selection import Selection
 from zsbr.train.sequences import SequenceDataset
 from zsbr.train.steps import StepsReader
-from zsbr.storage.warehouse import Warehouse
 
 
 @dataclass
@@ -68,10 +68,8 @@ def _estimated_steps(config: TrainConfig, batches_per_epoch: int) -> int:
     return min(b for b in (config.run.steps, config.run.epochs * batches_per_epoch) if b > 0)
 
 
-def _select(warehouse: Warehouse, config: TrainConfig, retrieval: Retrieval | None = None) -> Selection:
-    if config.selection == "behavior_retrieval":
-        return behavior_retrieval.select(warehouse, config, retrieval)
-    selection = select(warehouse, config.dataset, config.selection, config.task)
+def _select(warehouse: Warehouse, method) -> Selection:
+    selection = method.select(warehouse)
     if selection.retrieval and selection.retrieval["is_tiny_random"]:
         print(f"WARNING: {TINY_WARNING}", file=sys.stderr, flush=True)
     return selection
@@ -111,14 +109,12 @@ def train(warehouse: Warehouse, config: TrainConfig, out: Path, progress: bool =
     started = time.perf_counter()
     _check_new(out)
     _set_threads(config)
-    retrieval = None
-    if config.selection == "behavior_retrieval":  # trains its VAE here: nothing is written before it ends
-        retrieval = behavior_retrieval.retrieve(warehouse, config, progress)
-    selection = _select(warehouse, config, retrieval)
+    method = methods.build(config)
+    method.prepare(warehouse, progress)  # Behavior Retrieval trains its VAE here: nothing is written before it ends
+    selection = _select(warehouse, method)
     data = _dataset(warehouse, config, selection)
     _prepare_out(out)
-    if retrieval:
-        retrieval.save(out / run_dir.BEHAVIOR_RETRIEVAL_DIR)
+    method.save(out)
     config.save(out / run_dir.CONFIG_FILE)
     run_dir.write_json(out / run_dir.SELECTION_FILE, selection.to_dict())
     if config.data.normalize_obs:
@@ -144,10 +140,9 @@ def resume(warehouse: Warehouse, out: Path, steps: int | None = None, epochs: in
         raise ZsbrError(f"--resume {out}: {last} was written by a zsbr that did not save the sampler state; "
                         "it can be evaluated but not resumed")
     config = with_bounds(ckpt.config, steps, epochs)
-    retrieval = None
-    if config.selection == "behavior_retrieval":  # the run's own retrieval, not a new VAE
-        retrieval = Retrieval.load(out / run_dir.BEHAVIOR_RETRIEVAL_DIR)
-    selection = _select(warehouse, config, retrieval)
+    method = methods.build(config)
+    method.restore(out)
+    selection = _select(warehouse, method)
     started_with = run_dir.read_json(out, run_dir.SELECTION_FILE)
     if _trained_on(selection.to_dict()) != _trained_on(started_with):
         raise ZsbrError(
