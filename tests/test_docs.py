@@ -34,7 +34,8 @@ from zsbr.cli import build_parser, main
 ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
 PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]  # whose commands are checked
-LINKED = [*PAGES, ROOT / "CHANGELOG.md", ROOT / "bench" / "README.md", ROOT / "warehouse" / "README.md"]  # whose links are checked
+# whose links are checked
+LINKED = [*PAGES, ROOT / "CHANGELOG.md", ROOT / "bench" / "README.md", ROOT / "warehouse" / "README.md"]
 SHELL = {"", "sh", "bash", "shell", "console"}
 ZSBR = {"zsbr", ".venv/bin/zsbr"}
 PYTHON = {"python", "python3", ".venv/bin/python"}
@@ -129,7 +130,7 @@ def test_shown_command_exists(where, argv):
     if argv[0] in ZSBR:
         path, parser = leaf_parser(argv)
         own = {option for action in parser._actions for option in action.option_strings}
-        for token in argv[1 + len(path):]:
+        for token in argv[1 + len(path) :]:
             if token.startswith("--"):
                 flag = token.split("=", 1)[0]
                 assert flag in own, f"{where}: `zsbr {' '.join(path)}` has no flag {flag} (it has {sorted(own)})"
@@ -301,7 +302,9 @@ def test_layout_table_names_every_package_and_folder():
     except (OSError, subprocess.CalledProcessError):
         pytest.skip("not a git checkout")
     folders = {f"{line.split('/', 1)[0]}/" for line in tracked.splitlines() if "/" in line}
-    assert packages | folders <= listed, f"docs/development.md's layout table lacks {sorted((packages | folders) - listed)}"
+    assert packages | folders <= listed, (
+        f"docs/development.md's layout table lacks {sorted((packages | folders) - listed)}"
+    )
 
 
 def test_readme_is_a_front_page():
