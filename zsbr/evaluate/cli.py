@@ -4,17 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from zsbr.config import config_fields
+from zsbr.evaluate.config import EvalJobConfig
+from zsbr.flags import add_flags
+
 
 def register(subparsers, common) -> None:
     evaluate = subparsers.add_parser("evaluate", parents=[common], help="roll a trained run out in robosuite")
-    evaluate.add_argument("run", type=Path, help="run directory written by zsbr train")
-    evaluate.add_argument("--trials", type=int, default=100)
-    evaluate.add_argument("--seed", type=int, default=0)
-    evaluate.add_argument("--workers", type=int, default=1, help="rollout processes")
-    evaluate.add_argument("--horizon", type=int, help="steps per rollout (default: the run's eval.horizon)")
-    evaluate.add_argument("--checkpoint", help="a checkpoint file (default: RUN/checkpoints/last.pt)")
-    evaluate.add_argument("--env-meta", help="JSON env_args file (default: the training episodes' env_meta)")
-    evaluate.add_argument("--env-name", help="for runs trained on several envs: the env to evaluate in")
+    add_flags(evaluate, EvalJobConfig)
     evaluate.add_argument("--video", action="store_true", help="record the first --video-trials rollouts")
     evaluate.add_argument("--video-trials", type=int, default=3)
     evaluate.set_defaults(func=run_evaluate)
@@ -26,19 +23,9 @@ def register(subparsers, common) -> None:
 
 
 def run_evaluate(args) -> int:
-    from zsbr.evaluate.rollout import EvalJobConfig, evaluate
+    from zsbr.evaluate.rollout import evaluate
 
-    job = EvalJobConfig(
-        run=str(args.run),
-        trials=args.trials,
-        seed=args.seed,
-        workers=args.workers,
-        horizon=args.horizon,
-        checkpoint=args.checkpoint,
-        env_meta=args.env_meta,
-        env_name=args.env_name,
-        video_trials=args.video_trials if args.video else 0,
-    )
+    job = EvalJobConfig(**config_fields(EvalJobConfig, args, video_trials=args.video_trials if args.video else 0))
     report = evaluate(job)
     s = report["summary"]
     print(

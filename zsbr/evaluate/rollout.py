@@ -7,9 +7,8 @@ split across workers. Each worker builds its own env and policy from the checkpo
 
 from __future__ import annotations
 
-import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +16,8 @@ from tqdm import tqdm
 
 from zsbr.errors import ZsbrError
 from zsbr.evaluate.agent import Agent
-from zsbr.evaluate.env import make_env, observation, parse_env_meta
+from zsbr.evaluate.config import EvalJobConfig
+from zsbr.evaluate.env import make_env, observation
 from zsbr.evaluate.outcome import outcome_counts, trial_outcome
 from zsbr.evaluate.stats import wilson_interval
 from zsbr.sim.episode import IMAGE_SUFFIX, observe, reseed
@@ -27,67 +27,6 @@ from zsbr.train import checkpoint, run_dir
 VIDEO_CAMERA = "agentview"
 VIDEO_SIZE = 256
 VIDEO_FPS = 20
-
-
-@dataclass(frozen=True)
-class EvalJobConfig:
-    run: str
-    trials: int = 100
-    seed: int = 0
-    workers: int = 1
-    horizon: int | None = None  # None: the run's eval.horizon
-    checkpoint: str | None = None  # None: the run's last checkpoint
-    env_meta: str | None = None  # a JSON file of env_args; None: the training episodes' env_meta
-    env_name: str | None = None  # of a run whose episodes come from several envs: the one to evaluate in
-    video_trials: int = 0  # record this many first trials
-
-    def __post_init__(self):
-        if self.trials < 1 or self.workers < 1:
-            raise ZsbrError(f"evaluate: trials ({self.trials}) and workers ({self.workers}) must be >= 1")
-        if self.horizon is not None and self.horizon < 1:
-            raise ZsbrError(f"evaluate: horizon must be >= 1, got {self.horizon}")
-        if self.video_trials < 0:
-            raise ZsbrError("evaluate: video trials must be >= 0")
-
-    @property
-    def checkpoint_path(self) -> Path:
-        return Path(self.checkpoint) if self.checkpoint else Path(self.run) / run_dir.CHECKPOINT_DIR / run_dir.LAST_CHECKPOINT
-
-    def resolved_env_meta(self) -> dict:
-        if self.env_meta:
-            try:
-                return parse_env_meta(Path(self.env_meta).read_text(), self.env_meta)
-            except OSError as exc:
-                raise ZsbrError(f"--env-meta {self.env_meta}: {exc}") from exc
-        selection = run_dir.read_json(Path(self.run), run_dir.SELECTION_FILE)
-        metas = selection["env_metas"]
-        if not any(_names_env(m) for m in metas):
-            formats = sorted({json.loads(m).get("format") or "unknown" for m in metas})
-            detail = f"env_meta of format {', '.join(formats)}" if formats else "no env_meta"
-            raise ZsbrError(
-                f"run {self.run}: dataset {selection['dataset']!r} has no evaluation environment: its episodes "
-                f"record no simulator env ({detail}), as LeRobot and RLDS sources do not; to roll out in "
-                "robosuite anyway, pass --env-meta FILE (robomimic env_args JSON)"
-            )
-        recorded = [parse_env_meta(m, f"run {self.run}") for m in metas]
-        parsed = [m for m in recorded if m["env_name"] == self.env_name] if self.env_name else recorded
-        if len(parsed) != 1:
-            names = sorted({m["env_name"] for m in recorded})
-            raise ZsbrError(
-                f"run {self.run}: {len(parsed)} env_meta values match (envs of its episodes: {names}); "
-                "choose one with --env-name NAME or pass --env-meta FILE"
-            )
-        return parsed[0]
-
-
-def _names_env(env_meta: str) -> bool:
-    """Whether an episode's env_meta describes a simulator env (robomimic env_args have env_name);
-    text that is not a JSON object counts as one, for parse_env_meta to refuse by name."""
-    try:
-        meta = json.loads(env_meta)
-    except ValueError:
-        return True
-    return not isinstance(meta, dict) or "env_name" in meta
 
 
 def trial_seed(seed: int, trial: int) -> int:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from zsbr.config import config_fields
 from zsbr.errors import ZsbrError
-from zsbr.export.config import FORMATS
+from zsbr.export.config import FORMATS, ExportConfig
+from zsbr.flags import add_flags
 from zsbr.storage.warehouse import Warehouse
 
 
@@ -12,21 +13,18 @@ def register(subparsers, common) -> None:
     parser = subparsers.add_parser(
         "export", parents=[common], help="write a task's retrieval as robomimic filter keys, an episode list or Parquet"
     )
-    parser.add_argument("task")
-    parser.add_argument("--dataset", required=True)
+    add_flags(parser, ExportConfig, ("task", "dataset"))
     parser.add_argument(  # `--to FORMAT OUT` as one option: argparse (< 3.12) cannot take OUT after options
         "--to", required=True, nargs="+", metavar=("FORMAT", "OUT"),
         help=f"{' | '.join(FORMATS)}, then the file to write (none with --in-place): robomimic, the source HDF5 "
         "+ mask/zsbr_<task>; episodes, .json or .csv; parquet",
     )
-    parser.add_argument("--source", default=None, metavar="FILE",
-                        help="robomimic: the source HDF5 where it is now (moved, or one of several sources)")
-    parser.add_argument("--in-place", action="store_true", help="robomimic: add the masks to the source file itself")
+    add_flags(parser, ExportConfig, ("source", "in_place"))
     parser.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from zsbr.export import ExportConfig, run_export
+    from zsbr.export import run_export
 
     to, *out = args.to
     if len(out) > 1:

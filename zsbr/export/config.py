@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from zsbr.errors import ZsbrError
+from zsbr.flags import option
 from zsbr.storage.warehouse import check_identifier
 
 FORMATS = ("robomimic", "episodes", "parquet")
@@ -14,12 +15,14 @@ EPISODES_SUFFIXES = (".json", ".csv")
 
 @dataclass(frozen=True)
 class ExportConfig:
-    task: str
-    dataset: str
+    task: str = option(positional=True, help="the retrieval task whose decisions are written")
+    dataset: str = option(help="the dataset it was retrieved over")
     to: str  # robomimic (the source HDF5 with filter keys) | episodes (JSON / CSV) | parquet
     out: str | None = None  # the file to write; none with --in-place
-    source: str | None = None  # robomimic: the source HDF5 where it is not at its ingested path
-    in_place: bool = False  # robomimic: add the filter keys to the source file itself
+    source: str | None = option(
+        None, metavar="FILE", help="robomimic: the source HDF5 where it is now (moved, or one of several sources)"
+    )
+    in_place: bool = option(False, help="robomimic: add the masks to the source file itself")
 
     def __post_init__(self):
         check_identifier(self.task, "task name")

@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
-
 from zsbr import catalog
-from zsbr.storage import db
-from zsbr.config import config_fields, default_of
-from zsbr.models.loading import DEVICES, DTYPE_CHOICES
-from zsbr.retrieve.models import CACHE_DTYPE
+from zsbr.config import config_fields
+from zsbr.flags import add_flags
 from zsbr.retrieve.retrieve import RetrieveConfig
 from zsbr.retrieve.tasks import CROPS, NO_DETECTION_RULES
+from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
 
 
@@ -44,15 +41,8 @@ def register(subparsers, common) -> None:
         parser.set_defaults(func=run_task)
 
     retrieve = subparsers.add_parser("retrieve", parents=[common], help="retrieve a task's successful episodes")
-    retrieve.add_argument("task")
-    retrieve.add_argument("--dataset", required=True)
-    _model_options(retrieve)
-    retrieve.add_argument("--camera", default=None, help="camera to score (default: the task's, else the only one)")
+    add_flags(retrieve, RetrieveConfig)
     retrieve.add_argument("--metrics", action="store_true", help="print accuracy, precision, recall, F1")
-    retrieve.add_argument(
-        "--skip-incomplete", action="store_true",
-        help="write the episodes the cache can answer when some need crops it lacks",
-    )
     retrieve.set_defaults(func=run_retrieve)
 
     report = subparsers.add_parser("report", parents=[common], help="write an HTML page to inspect a retrieval")
@@ -61,21 +51,6 @@ def register(subparsers, common) -> None:
     report.add_argument("--out", required=True, help="HTML file to write")
     report.add_argument("--gallery", type=int, default=6, help="episodes shown at each end of the margin order")
     report.set_defaults(func=run_report)
-
-
-def _model_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--detector", default=None,
-        help="detector name or directory (default: the one the dataset was embedded with; among several, the task's)",
-    )
-    parser.add_argument("--clip", default=None, help="CLIP name or directory (default: likewise)")
-    parser.add_argument(
-        "--dtype", default=default_of(RetrieveConfig, "dtype"), choices=(CACHE_DTYPE, *DTYPE_CHOICES),
-        help="the models' dtype; cache (default): the one the dataset's cache was embedded in",
-    )
-    parser.add_argument(
-        "--device", default=default_of(RetrieveConfig, "device"), choices=DEVICES, help="where the text encoders run"
-    )
 
 
 def run_task(args) -> int:

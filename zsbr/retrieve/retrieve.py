@@ -14,7 +14,9 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
 from zsbr.errors import ZsbrError
-from zsbr.retrieve.models import retrieval_models
+from zsbr.flags import option
+from zsbr.models.loading import DEVICES, DTYPE_CHOICES
+from zsbr.retrieve.models import CACHE_DTYPE, retrieval_models
 from zsbr.retrieve.prompts import embed_task_prompts
 from zsbr.retrieve.scoring import score_task
 from zsbr.retrieve.tasks import Task, get_task, sync_catalog
@@ -33,14 +35,21 @@ WHERE task = $task AND dataset = $dataset AND detector_key = $detector_key AND c
 class RetrieveConfig:
     """`zsbr retrieve`: which task over which dataset, and which models embed its prompts."""
 
-    task: str
-    dataset: str
-    detector: str | None = None  # None: the one the dataset's cache was embedded with (retrieve.models)
-    clip: str | None = None  # None: likewise
-    dtype: str = "cache"  # of both models: cache (the dtype the dataset's cache was made in) | auto | fp32 | bf16 | fp16
-    device: str = "cpu"  # where the text encoders run
-    camera: str | None = None  # overrides the task's camera
-    skip_incomplete: bool = False  # write the complete episodes when some need missing crops
+    task: str = option(positional=True, help="the task (a catalog task or one of `zsbr task add`)")
+    dataset: str = option(help="the dataset whose cached frames are scored")
+    detector: str | None = option(
+        None, help="detector name or directory (default: the one the dataset was embedded with; among several, the task's)"
+    )
+    clip: str | None = option(None, help="CLIP name or directory (default: likewise)")
+    dtype: str = option(
+        CACHE_DTYPE, choices=(CACHE_DTYPE, *DTYPE_CHOICES),
+        help="the models' dtype; cache (default): the one the dataset's cache was embedded in",
+    )
+    device: str = option("cpu", choices=DEVICES, help="where the text encoders run")
+    camera: str | None = option(None, help="camera to score (default: the task's, else the only one)")
+    skip_incomplete: bool = option(
+        False, help="write the episodes the cache can answer when some need crops it lacks"
+    )
 
     def __post_init__(self):
         check_identifier(self.task, "task name")
