@@ -9,7 +9,7 @@ INSTALLED := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export TF_CPP_MIN_LOG_LEVEL ?= 2
 
-.PHONY: install system-deps test test-fast demo ingest embed models-tiny bench bench-ingest bench-embed bench-retrieve bench-train bench-concurrency bench-scale paper
+.PHONY: install system-deps lint test test-fast demo ingest embed models-tiny bench bench-ingest bench-embed bench-retrieve bench-train bench-concurrency bench-scale paper
 
 install: $(INSTALLED)
 
@@ -24,11 +24,19 @@ $(INSTALLED): pyproject.toml Makefile
 	$(PIP) install torch==2.13.0
 	# robosuite without its mink==0.0.5 pin (mink forces numpy<2); its other deps are in pyproject
 	$(PIP) install --no-deps robosuite==1.5.2
-	$(PIP) install -e '.[test,ray]'
+	# every extra (the core alone: `pip install .`; see pyproject.toml) and the test tools
+	$(PIP) install -e '.[all,test]'
 	touch $@
 
-# The whole suite (what CI runs). pytest's exit code 5 (no test collected) fails the target too.
-test: install system-deps
+# The linter and the formatter's check (rules in pyproject.toml's [tool.ruff]); `ruff format .`
+# and `ruff check --fix .` repair most of what they report.
+lint: install
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+# The whole suite (what CI runs), after the lint; pytest prints its 20 slowest tests (pyproject's
+# addopts). pytest's exit code 5 (no test collected) fails the target too.
+test: install system-deps lint
 	$(VENV)/bin/pytest -q
 
 # For developers: the suite less the tests marked slow (each over ~10 s on the 2-core host).

@@ -1,4 +1,5 @@
-"""Shared pytest fixtures: a fresh warehouse per test, one with the `ingested` dataset, tiny models."""
+"""Shared pytest fixtures: a fresh warehouse per test, one with the `ingested` dataset, tiny models;
+and the check that a test taking a simulator or Ray fixture carries its marker."""
 
 from __future__ import annotations
 
@@ -14,8 +15,9 @@ from zsbr.embed.config import EmbedConfig
 from zsbr.storage.warehouse import Warehouse
 
 # Fixture modules shared by the whole suite: tiny_models (session-scoped tiny CLIP/OWL-ViT/OWLv2),
-# ray_cluster (session-scoped local Ray, 2 CPUs), small_disk (a size-limited filesystem).
-pytest_plugins = ["tests.fixtures.models", "tests.fixtures.ray_cluster", "tests.fixtures.disk"]
+# ray_cluster (session-scoped local Ray, 2 CPUs), small_disk (a size-limited filesystem), wheel
+# (zsbr built as a wheel, once per session).
+pytest_plugins = ["tests.fixtures.models", "tests.fixtures.ray_cluster", "tests.fixtures.disk", "tests.fixtures.wheel"]
 
 
 @pytest.fixture
@@ -46,3 +48,25 @@ def tiny_config(tiny_models):
         return EmbedConfig(**{**fields, **overrides})
 
     return make
+
+
+# The fixtures that bring in what a marker stands for (pyproject.toml's markers): a test taking
+# one must carry the marker, so that `-m "not sim"` or `-m "not ray"` leaves out all that needs it.
+MARKER_OF_FIXTURE = {
+    "ray_cluster": "ray",
+    "sim_files": "sim",
+    "lift_run": "sim",
+    "image_run": "sim",
+    "generated": "sim",
+}
+
+
+def pytest_collection_modifyitems(items):
+    unmarked = sorted(
+        f"{item.nodeid} (takes {fixture}: mark it {marker})"
+        for item in items
+        for fixture, marker in MARKER_OF_FIXTURE.items()
+        if fixture in getattr(item, "fixturenames", ()) and item.get_closest_marker(marker) is None
+    )
+    if unmarked:
+        raise pytest.UsageError("tests without the marker of a fixture they take:\n" + "\n".join(unmarked))

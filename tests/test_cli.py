@@ -1,14 +1,44 @@
-"""The `zsbr` command: warehouse selection and `zsbr sql`."""
+"""The `zsbr` command: its table of commands, warehouse selection and `zsbr sql`."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
 
 from tests.fixtures.robomimic import write_robomimic_hdf5
-from zsbr.cli import main
+from zsbr.cli import COMMANDS, build_parser, main
+from zsbr.extras import EXTRAS
 from zsbr.storage.warehouse import resolve_root
+
+
+def subcommands(parser: argparse.ArgumentParser) -> list[str]:
+    (action,) = (a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return list(action.choices)
+
+
+def test_each_command_module_registers_exactly_its_commands_in_the_tables_order():
+    for command, module in COMMANDS.items():
+        assert subcommands(build_parser(command)) == [c for c, m in COMMANDS.items() if m == module]
+    assert subcommands(build_parser()) == list(COMMANDS)  # `zsbr --help` lists them all
+
+
+def test_zsbr_sql_imports_no_other_command_and_no_library_of_an_extra(tmp_path):
+    path = write_robomimic_hdf5(tmp_path / "can.hdf5", num_demos=2, cameras=())
+    root = str(tmp_path / "wh")
+    assert main(["ingest", "robomimic", str(path), "--dataset", "can", "--warehouse", root]) == 0
+    listing = tmp_path / "modules.json"
+    script = (
+        "import json, sys; from zsbr.cli import main;"
+        f"code = main(['sql', 'SELECT count(*) FROM episodes', '--warehouse', {root!r}]);"
+        f"open({str(listing)!r}, 'w').write(json.dumps(sorted(sys.modules))); sys.exit(code)"
+    )
+    subprocess.run([sys.executable, "-c", script], check=True, capture_output=True, cwd=tmp_path)
+    loaded = set(json.loads(listing.read_text()))
+    others = {m.removesuffix(".cli") for m in COMMANDS.values() if m != COMMANDS["sql"]}
+    assert {m for m in loaded if m in others or m.rpartition(".")[0] in others} == set()
+    assert {m.partition(".")[0] for m in loaded} & set(EXTRAS) == set()
 
 
 def test_warehouse_flag_beats_environment_beats_default(monkeypatch, tmp_path):

@@ -8,51 +8,23 @@ through a .pth file: no package index is needed, and this venv's editable zsbr i
 
 from __future__ import annotations
 
-import os
-import shutil
 import site
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
 
-import pytest
-
 from tests.fixtures.robomimic import write_robomimic_hdf5
+from tests.fixtures.wheel import REPO, run, user_env
 
-REPO = Path(__file__).resolve().parents[1]
 NUM_DEMOS = 4
 TOP_K = 4
-# What a build needs, not the working data beside it (.venv, warehouse/, data/, ...).
-SOURCES = ("pyproject.toml", "README.md", "zsbr", "sql", "schemas", "jobs")
 
 
 def shipped_files() -> set[str]:
     """The repository files that the wheel must hold under zsbr/_shipped/."""
     patterns = ("sql/*/*.sql", "schemas/*.json", "jobs/tasks.toml", "jobs/train/*.toml", "jobs/experiments/*.toml")
     return {p.relative_to(REPO).as_posix() for pattern in patterns for p in REPO.glob(pattern)}
-
-
-def run(args: list, cwd: Path, env: dict) -> subprocess.CompletedProcess:
-    result = subprocess.run([str(a) for a in args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, f"{args}: exit {result.returncode}\n{result.stdout}\n{result.stderr}"
-    return result
-
-
-@pytest.fixture(scope="module")
-def wheel(tmp_path_factory) -> Path:
-    tmp = tmp_path_factory.mktemp("wheel")
-    src = tmp / "src"
-    src.mkdir()
-    for name in SOURCES:
-        if (REPO / name).is_dir():
-            shutil.copytree(REPO / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
-        else:
-            shutil.copy2(REPO / name, src / name)
-    run([sys.executable, "-m", "pip", "wheel", ".", "--no-deps", "--no-build-isolation", "-q", "-w", tmp / "dist"],
-        cwd=src, env=os.environ.copy())
-    (path,) = (tmp / "dist").glob("zsbr-*.whl")
-    return path
 
 
 def test_wheel_holds_the_shipped_files_and_every_package(wheel):
@@ -70,16 +42,16 @@ def test_installed_wheel_runs_the_pipeline_outside_the_repository(wheel, tmp_pat
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", venv], check=True)
     python = venv / "bin" / "python"
     run([sys.executable, "-m", "pip", "--python", python, "install", "--no-deps", "-q", wheel], cwd=tmp_path,
-        env=os.environ.copy())
+        env=user_env())
     purelib = Path(run([python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                       cwd=tmp_path, env=os.environ.copy()).stdout.strip())
+                       cwd=tmp_path, env=user_env()).stdout.strip())
     # this venv's dependencies, as plain path entries: the .pth files there (the editable
     # finder of this checkout's zsbr among them) are not processed
     (purelib / "zz_test_dependencies.pth").write_text("\n".join(site.getsitepackages()) + "\n")
 
     work = tmp_path / "work"
     work.mkdir()
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "ZSBR_WAREHOUSE", "VIRTUAL_ENV")}
+    env = user_env()
     env["MUJOCO_GL"] = "egl"
     # the installed zsbr is imported, not this checkout's, and its modules read the installed files
     probe = ("import zsbr, zsbr.catalog, zsbr.storage.db, zsbr.storage.schemas, zsbr.train.config as train; print(zsbr.__file__); "

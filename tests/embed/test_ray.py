@@ -28,6 +28,7 @@ def ray_config(tiny_config, **overrides):
 
 
 @pytest.mark.slow
+@pytest.mark.ray
 def test_two_actors_write_the_local_engines_rows(ray_cluster, tiny_config, tmp_path, warehouse_factory):
     on_ray = ingest_robomimic(warehouse_factory("ray"), tmp_path / "ray")
     local = ingest_robomimic(warehouse_factory("local"), tmp_path / "local")
@@ -41,6 +42,7 @@ def test_two_actors_write_the_local_engines_rows(ray_cluster, tiny_config, tmp_p
     assert rows(on_ray, "SELECT status, count_planned FROM embed_runs") == [("done", STRIDE_2)]
 
 
+@pytest.mark.ray
 def test_once_only_across_engines(ray_cluster, ingested, tiny_config, counter):
     first = run_embed(ingested, ray_config(tiny_config), progress=False)
     assert first.count_planned == len(LENGTHS)
@@ -68,6 +70,7 @@ def dies_once_builder(config, need_detector, marker: str, after: int):
 
 
 @pytest.mark.slow
+@pytest.mark.ray
 def test_a_worker_that_dies_mid_job_is_replaced_and_the_rows_are_exact(
     ray_cluster, ingested, tiny_config, tmp_path, warehouse_factory
 ):

@@ -17,6 +17,8 @@ from zsbr.train.config import TrainConfig, build_config
 from zsbr.train.steps import StepsReader
 from zsbr.train.trainer import train
 
+pytestmark = pytest.mark.sim  # rollouts in robosuite
+
 SIZE = 24
 
 

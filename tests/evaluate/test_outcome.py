@@ -20,6 +20,7 @@ CASES = [
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("task", "at_rest", "succeeded", "failed"), CASES)
+@pytest.mark.sim
 def test_the_scripted_outcomes_are_told_apart(task, at_rest, succeeded, failed, tmp_path):
     config = GenerateConfig(task=task, episodes=2, out=str(tmp_path / "unused.hdf5"), seed=3)
     env = build_env(config)

@@ -10,6 +10,8 @@ from zsbr.evaluate.env import make_env, observation
 from zsbr.evaluate.rollout import EvalJobConfig, evaluate
 from zsbr.sim.episode import reseed
 
+pytestmark = pytest.mark.sim  # rollouts in robosuite
+
 
 def test_reseeding_fixes_the_initial_state_and_object_maps_to_object_state():
     env = make_env(lift_env_args())

@@ -18,6 +18,8 @@ from tests.train.test_resume import assert_same_run
 from zsbr.cli import main
 from zsbr.train import run_dir
 
+pytestmark = pytest.mark.sim  # its cells evaluate in robosuite
+
 PAPER = Path(__file__).resolve().parents[2] / "jobs" / "experiments" / "paper.toml"
 TRAIN_CONFIG = PAPER.parent.parent / "train" / "bc_rnn_gmm_short.toml"
 

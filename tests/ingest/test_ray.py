@@ -43,6 +43,7 @@ def assert_parts(partition, count: int) -> None:
     assert names == {MANIFEST_FILE} | {PART_FILE.format(table=t, part=i) for t in SOURCE_TABLES for i in range(count)}
 
 
+@pytest.mark.ray
 def test_a_multi_demo_hdf5_on_two_workers_equals_one_process(ray_cluster, tmp_path):
     path = write_robomimic_hdf5(tmp_path / "many.hdf5", lengths=[3, 5, 4, 6, 2, 5, 3], cameras=("agentview", "eye"))
     config = IngestConfig("robomimic", str(path), "many")
@@ -82,6 +83,7 @@ def test_a_multi_demo_hdf5_on_two_workers_equals_one_process(ray_cluster, tmp_pa
         np.testing.assert_array_equal(a.images["agentview"], b.images["agentview"])
 
 
+@pytest.mark.ray
 def test_a_multi_shard_rlds_split_equals_one_process(ray_cluster, tmp_path):
     directory = write_bc_z_rlds(tmp_path / "rlds", num_episodes=6, steps_per_episode=3, num_shards=2)
     config = IngestConfig("rlds", str(directory), "bc_z")
@@ -95,6 +97,7 @@ def test_a_multi_shard_rlds_split_equals_one_process(ray_cluster, tmp_path):
     assert_same_partition(on_ray, local, "bc_z")
 
 
+@pytest.mark.ray
 def test_a_dataset_of_parted_and_one_file_sources(ray_cluster, tmp_path):
     first = write_robomimic_hdf5(tmp_path / "first.hdf5", lengths=[3, 4, 5])
     second = write_robomimic_hdf5(tmp_path / "second.hdf5", lengths=[2, 3], seed=1)
@@ -108,6 +111,7 @@ def test_a_dataset_of_parted_and_one_file_sources(ray_cluster, tmp_path):
     assert len(dataset_episodes(warehouse, "mixed")) == 5
 
 
+@pytest.mark.ray
 def test_a_failing_part_commits_nothing_and_keeps_the_old_partition(ray_cluster, tmp_path):
     path = write_robomimic_hdf5(tmp_path / "src.hdf5", lengths=[3, 4, 5, 3])
     config = IngestConfig("robomimic", str(path), "src")
@@ -124,6 +128,7 @@ def test_a_failing_part_commits_nothing_and_keeps_the_old_partition(ray_cluster,
     assert not list((warehouse.root / ".staging").iterdir())
 
 
+@pytest.mark.ray
 def test_parts_with_different_observation_keys_are_refused(ray_cluster, tmp_path):
     path = write_robomimic_hdf5(tmp_path / "mixed.hdf5", lengths=[3, 4, 5, 3])
     with h5py.File(path, "a") as f:

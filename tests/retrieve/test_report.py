@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from html.parser import HTMLParser
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from zsbr.cli import main
@@ -78,6 +79,7 @@ def parse(page: str) -> Element:
     return builder.root
 
 
+@pytest.mark.browser
 def test_report_shows_the_written_decisions_and_renders_in_chromium(cached_warehouse, tiny_models, tmp_path, capsys):
     chromium = shutil.which("chromium")
     assert chromium, "headless Chromium is needed: apt-get install -y chromium"

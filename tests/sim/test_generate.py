@@ -43,6 +43,7 @@ def restore(env, model_file: str, state: np.ndarray) -> None:
 
 
 @pytest.mark.parametrize("task", TASKS)
+@pytest.mark.sim
 def test_label_is_the_success_check_at_the_last_state(sim_files, replay_envs, task):
     env = replay_envs[task]
     with h5py.File(sim_files["configs"][task].out) as file:
@@ -57,6 +58,7 @@ def test_label_is_the_success_check_at_the_last_state(sim_files, replay_envs, ta
 
 
 @pytest.mark.parametrize("task", TASKS)
+@pytest.mark.sim
 def test_file_has_the_robomimic_layout(sim_files, task):
     with h5py.File(sim_files["configs"][task].out) as file:
         data = file["data"]
@@ -90,6 +92,7 @@ def test_file_has_the_robomimic_layout(sim_files, task):
 
 
 @pytest.mark.parametrize("task", TASKS)
+@pytest.mark.sim
 def test_saved_states_replay_the_recorded_observations(sim_files, replay_envs, task):
     env = replay_envs[task]
     keys = ("robot0_eef_pos", "robot0_joint_pos", "robot0_joint_vel", "robot0_gripper_qpos", OBJECT_POS[task])
@@ -108,6 +111,7 @@ def test_saved_states_replay_the_recorded_observations(sim_files, replay_envs, t
 
 
 @pytest.mark.slow
+@pytest.mark.sim
 def test_an_episode_depends_only_on_seed_and_index(sim_files, replay_envs):
     """What makes the file independent of --workers: episode i is rebuilt from (seed, i) alone."""
     config = sim_files["configs"]["nut_assembly"]
@@ -121,6 +125,7 @@ def test_an_episode_depends_only_on_seed_and_index(sim_files, replay_envs):
         np.testing.assert_array_equal(episode.actions, file["data/demo_1/actions"][()])
 
 
+@pytest.mark.sim
 def test_config_is_saved_beside_the_file(sim_files):
     config = sim_files["configs"]["nut_assembly"]
     saved = json.loads(config.config_path().read_text())
@@ -144,6 +149,7 @@ def test_intended_successes_follow_the_fraction(tmp_path, fraction, expected):
 
 
 @pytest.mark.slow
+@pytest.mark.sim
 def test_worker_processes_write_the_same_file(sim_files, tmp_path):
     """Two spawned workers give the same demos as one process (fast version above)."""
     config = replace(sim_files["configs"]["nut_assembly"], out=str(tmp_path / "parallel.hdf5"), workers=2)

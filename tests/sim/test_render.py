@@ -20,6 +20,7 @@ from zsbr.storage.atomic import TMP_MARK
 LIVE_STEPS = 12
 
 
+@pytest.mark.sim
 def test_frame_rendered_from_state_equals_the_live_frame(tmp_path):
     """Live: the recorder's frames while the scripted policy runs (--camera-obs). From state: a
     fresh env loads the saved model_file, sets each saved state and renders."""
@@ -50,6 +51,7 @@ def test_frame_rendered_from_state_equals_the_live_frame(tmp_path):
     ("frames", "chosen"),
     [("stride:100", lambda n: sorted({*range(0, n, 100), n - 1})), ("steps:0,-1,100000", lambda n: [0, n - 1])],
 )
+@pytest.mark.sim
 def test_chosen_frames_go_to_the_frames_group(sim_copy, frames, chosen):
     path = sim_copy("can_pick")
     render_file(RenderConfig(str(path), ("agentview",), 24, frames), progress=False)
@@ -74,6 +76,7 @@ def truncate(path, steps: int) -> None:
             demo.attrs["num_samples"] = steps
 
 
+@pytest.mark.sim
 def test_all_frames_go_to_obs_and_are_upright(sim_copy):
     path = sim_copy("nut_assembly")
     truncate(path, 3)
@@ -89,6 +92,7 @@ def test_all_frames_go_to_obs_and_are_upright(sim_copy):
     assert bottom > top + 20, (top, bottom)
 
 
+@pytest.mark.sim
 def test_ingest_reads_the_rendered_last_frames(sim_copy, warehouse):
     path = sim_copy("nut_assembly")
     assert main(["render", str(path), "--camera", "agentview", "--size", "64", "--frames", "last"]) == 0
@@ -118,6 +122,7 @@ def test_bad_frame_selection_is_a_user_error(frames):
         RenderConfig("x.hdf5", ("agentview",), 64, frames)
 
 
+@pytest.mark.sim
 def test_render_errors_exit_2_and_leave_the_file_unchanged(sim_copy, tmp_path, capsys):
     assert main(["render", str(tmp_path / "missing.hdf5")]) == 2
     path = sim_copy("nut_assembly")

@@ -20,6 +20,8 @@ from zsbr.storage import db
 from zsbr.storage.atomic import TMP_MARK
 from zsbr.storage.warehouse import Warehouse
 
+pytestmark = pytest.mark.sim  # robosuite renders every recording
+
 SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"  # <repo>/../shared/data
 DEMOS = SHARED_DATA / "robosuite_1_0_demos"
 SIZE = 64

@@ -95,6 +95,7 @@ def br_config(steps=6, vae_steps=40, **section) -> TrainConfig:
     return TrainConfig.from_dict(spec)
 
 
+@pytest.mark.sim
 def test_the_vae_learns_embeds_deterministically_and_retrieves_the_task_behavior(br_warehouse, one_thread):
     found = retrieve(br_warehouse, br_config(vae_steps=600), progress=False)
     losses = np.array(found.vae_losses)
@@ -120,6 +121,7 @@ def test_the_vae_learns_embeds_deterministically_and_retrieves_the_task_behavior
     assert sum(stats["count_retrieved_by_episode"].values()) == retrieved.sum()
 
 
+@pytest.mark.sim
 def test_the_vae_is_trained_by_the_run_seed_alone(br_warehouse, one_thread):
     a = retrieve(br_warehouse, br_config(vae_steps=20), progress=False)
     b = retrieve(br_warehouse, br_config(vae_steps=20), progress=False)
@@ -145,6 +147,7 @@ def test_sequences_start_only_at_chosen_steps_and_mix_the_task_share(ingested_lo
     assert all(tuple(a) in task_actions for b, n in zip(batches, (3, 1)) for a in b.actions[n:, 0])
 
 
+@pytest.mark.sim
 def test_train_cli_runs_behavior_retrieval_and_records_what_it_retrieved(br_warehouse, tmp_path, capsys):
     config = tmp_path / "br.toml"
     config.write_text("[policy]\nrnn_hidden = 8\n[optim]\nbatch_size = 16\n[run]\nnum_threads = 1\n"
@@ -176,6 +179,7 @@ def test_train_cli_runs_behavior_retrieval_and_records_what_it_retrieved(br_ware
         (["--selection", "behavior_retrieval", "--task-data", "prior"], "the prior dataset itself"),
     ],
 )
+@pytest.mark.sim
 def test_train_cli_refuses_bad_task_data_in_one_line_writing_nothing(br_warehouse, tmp_path, capsys, options, message):
     out = tmp_path / "run"
     assert main(["train", "--warehouse", str(br_warehouse.root), "--dataset", "prior", *options, "--steps", "2",
@@ -185,6 +189,7 @@ def test_train_cli_refuses_bad_task_data_in_one_line_writing_nothing(br_warehous
     assert not out.exists() or not any(out.iterdir())
 
 
+@pytest.mark.sim
 def test_a_resumed_behavior_retrieval_run_equals_one_run_and_reuses_its_retrieval(br_warehouse, tmp_path):
     whole, parts = tmp_path / "whole", tmp_path / "parts"
     train(br_warehouse, br_config(steps=9), whole, progress=False)
