@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from zsbr import config, resources
+from zsbr.models.families import DETECTORS
 from zsbr.models.identity import DEFAULT_CLIP, DEFAULT_DETECTOR, detector_family
 
 CATALOG_PATH = resources.catalog_path()
@@ -18,7 +19,7 @@ def load(path: Path = CATALOG_PATH) -> dict:
 def default_threshold(detector: str) -> float:
     """The detection threshold of a task that sets none: the paper's 0.1 for OWL-ViT v1, 0 for
     OWLv2 (whose scores run lower)."""
-    return 0.0 if detector_family(detector) == "owlv2" else 0.1
+    return DETECTORS[detector_family(detector)].default_threshold
 
 
 def with_defaults(task: dict, path: Path = CATALOG_PATH) -> dict:

@@ -21,6 +21,7 @@ from datetime import UTC, datetime
 
 from zsbr import __version__
 from zsbr.errors import ZsbrError
+from zsbr.models.families import detector_of_key
 from zsbr.storage import db
 
 OBJECTNESS = "objectness"
@@ -37,7 +38,7 @@ class Ranking:
     @classmethod
     def of(cls, detector_key: str, prompts) -> Ranking:
         """OWLv2 (model_key family owlv2) ranks by objectness; OWL-ViT v1 by `prompts`."""
-        if detector_key.startswith("owlv2:"):
+        if detector_of_key(detector_key).ranks_by_objectness:
             return cls(OBJECTNESS)
         prompts = tuple(prompts)
         digest = hashlib.sha256(json.dumps(list(prompts)).encode()).hexdigest()[:12]

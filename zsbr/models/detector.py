@@ -14,6 +14,7 @@ import numpy as np
 
 from zsbr.errors import ZsbrError
 from zsbr.models.base import LoadedModel, from_pretrained
+from zsbr.models.families import DETECTORS
 from zsbr.models.identity import ModelRef
 
 
@@ -41,9 +42,9 @@ class Detector(LoadedModel):
         import transformers as tf
 
         super().__init__(model, dtype, device)
-        v1 = self.family == "owlvit"
-        model_class = tf.OwlViTForObjectDetection if v1 else tf.Owlv2ForObjectDetection
-        processor_class = tf.OwlViTProcessor if v1 else tf.Owlv2Processor
+        family = DETECTORS[self.family]
+        self.ranks_by_objectness = family.ranks_by_objectness
+        model_class, processor_class = getattr(tf, family.model_class), getattr(tf, family.processor_class)
         self.model, self.processor = from_pretrained(model_class, processor_class, self.files, dtype, device)
         # OWLv2 pads frames to a square (bottom/right) before resizing; OWL-ViT v1 stretches them.
         self.pads_to_square = bool(getattr(self.processor.image_processor, "do_pad", False))
@@ -92,7 +93,7 @@ class Detector(LoadedModel):
             shift = model.class_head.logit_shift(feats)[..., 0]
             scale = model.class_head.elu(model.class_head.logit_scale(feats))[..., 0] + 1
             boxes = model.box_predictor(feats, feature_map)
-            objectness = model.objectness_predictor(feats) if self.family == "owlv2" else None
+            objectness = model.objectness_predictor(feats) if self.ranks_by_objectness else None
 
         def numpy(t):
             return t.float().cpu().numpy()

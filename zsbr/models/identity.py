@@ -13,12 +13,12 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from zsbr.errors import ZsbrError
+from zsbr.models.families import FAMILIES
 from zsbr.models.loading import DTYPES, ModelFiles, model_type, resolve
 from zsbr.models.tiny import write_tiny_models
 
 DEFAULT_DETECTOR = "google/owlvit-base-patch32"  # the paper's models
 DEFAULT_CLIP = "openai/clip-vit-base-patch32"
-FAMILIES = {"detector": ("owlvit", "owlv2"), "clip": ("clip",)}
 TINY_MODELS_DIR = ".models/tiny"  # where `zsbr models tiny` writes and the offline fallback looks
 
 

@@ -14,8 +14,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from zsbr.models.families import CLIPS, DETECTORS
+
 TINY_MARKER = "ZSBR_TINY_RANDOM"
-FAMILIES = ("clip", "owlvit", "owlv2")
+FAMILIES = (*CLIPS, *DETECTORS)  # clip, owlvit, owlv2: the order seeds each family's weights
 SIZES = ("tiny", "base")
 
 _BOS, _EOS = "<|startoftext|>", "<|endoftext|>"
