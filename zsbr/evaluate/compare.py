@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from zsbr.errors import ZsbrError
-from zsbr.train import run_dir
 from zsbr.retrieve.decisions import TINY_WARNING
+from zsbr.train import run_dir
 
 COLUMNS = ("run", "selection", "episodes", "retrieval acc", "train steps", "success rate [95% CI]", "trials")
 
