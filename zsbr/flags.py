@@ -75,18 +75,19 @@ def _add(parser: argparse.ArgumentParser, field: dataclasses.Field, hint, option
     if hint is bool:
         if field.default is not False:
             raise TypeError(f"option {field.name}: a switch (bool) must default to False")
-        parser.add_argument(_spelling(field.name), action="store_true", **kwargs)
+        parser.add_argument(spelling(field.name), action="store_true", **kwargs)
         return
     kwargs["type"] = _scalar(field.name, hint)
     if meta["positional"]:
         parser.add_argument(field.name, **kwargs)
     elif has_default or optional:
-        parser.add_argument(_spelling(field.name), default=field.default if has_default else None, **kwargs)
+        parser.add_argument(spelling(field.name), default=field.default if has_default else None, **kwargs)
     else:
-        parser.add_argument(_spelling(field.name), required=True, **kwargs)
+        parser.add_argument(spelling(field.name), required=True, **kwargs)
 
 
-def _spelling(name: str) -> str:
+def spelling(name: str) -> str:
+    """The flag of field `name`: `top_k` -> `--top-k`."""
     return "--" + name.replace("_", "-")
 
 
