@@ -36,7 +36,13 @@ from __future__ import annotations
 from zsbr.models.clip import Clip
 from zsbr.models.detector import Candidates, Detector
 from zsbr.models.identity import (
-    DEFAULT_CLIP, DEFAULT_DETECTOR, TINY_MODELS_DIR, ModelRef, detector_family, offline_fallback, resolve_model,
+    DEFAULT_CLIP,
+    DEFAULT_DETECTOR,
+    TINY_MODELS_DIR,
+    ModelRef,
+    detector_family,
+    offline_fallback,
+    resolve_model,
 )
 from zsbr.models.loading import DtypeChoice, choose_dtype, dtype_note
 from zsbr.models.registry import register

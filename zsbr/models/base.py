@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 from zsbr.models.identity import ModelRef, resolve_model
 from zsbr.models.loading import ModelFiles, check_dtype_device, torch_dtype
@@ -63,7 +63,7 @@ class LoadedModel:
             "embed_dim": self.embed_dim,
             "image_size": self.image_size,
             "is_tiny_random": self.is_tiny_random,
-            "created_at": datetime.now(timezone.utc),
+            "created_at": datetime.now(UTC),
         }
 
     def __repr__(self) -> str:

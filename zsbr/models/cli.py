@@ -28,8 +28,8 @@ def run_tiny(args) -> int:
 
 
 def run_list(args) -> int:
-    from zsbr.storage import db
     from zsbr.embed.runs import settings_summary
+    from zsbr.storage import db
     from zsbr.storage.warehouse import Warehouse
 
     with db.read(Warehouse(args.warehouse)) as con:

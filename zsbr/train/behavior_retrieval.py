@@ -27,18 +27,18 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import torch
 
-from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
+from zsbr.storage.atomic import atomic_output
+from zsbr.storage.warehouse import Warehouse
 from zsbr.train import run_dir
 from zsbr.train.config import TrainConfig
-from zsbr.train.selection import Selection, dataset_episodes, of_episodes, select as select_episodes
+from zsbr.train.selection import Selection, dataset_episodes, of_episodes
+from zsbr.train.selection import select as select_episodes
 from zsbr.train.steps import StepsReader
 from zsbr.train.vae import StateActionVAE, train_vae
-from zsbr.storage.warehouse import Warehouse
 
 VAE_FILE = "vae.pt"
 SCORES_FILE = "scores.parquet"
@@ -81,7 +81,7 @@ class Retrieval:
         run_dir.write_json(directory / STATS_FILE, self.stats)
 
     @classmethod
-    def load(cls, directory: Path) -> "Retrieval":
+    def load(cls, directory: Path) -> Retrieval:
         try:
             scores = pq.read_table(directory / SCORES_FILE)
             stats = json.loads((directory / STATS_FILE).read_text())

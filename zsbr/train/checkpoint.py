@@ -14,8 +14,8 @@ from pathlib import Path
 import torch
 
 from zsbr import __version__
-from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
+from zsbr.storage.atomic import atomic_output
 from zsbr.train.config import TrainConfig
 from zsbr.train.normalize import ObsNormalizer
 from zsbr.train.policy import BCRNNGMM

@@ -27,9 +27,9 @@ def register(subparsers, common) -> None:
 
 
 def run(args) -> int:
+    from zsbr.storage.warehouse import Warehouse
     from zsbr.train.config import build_config
     from zsbr.train.trainer import resume, train
-    from zsbr.storage.warehouse import Warehouse
 
     if args.resume:
         given = [f"--{name}" for name in RUN_OPTIONS if getattr(args, name) is not None]

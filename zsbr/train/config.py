@@ -15,9 +15,9 @@ from pathlib import Path
 
 from zsbr import config as config_files
 from zsbr import resources
-from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
 from zsbr.flags import option, spelling
+from zsbr.storage.atomic import atomic_output
 from zsbr.storage.warehouse import check_identifier
 from zsbr.train.methods import METHODS, NAMES
 
@@ -209,11 +209,11 @@ class TrainConfig:
             tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
-    def from_dict(cls, spec: dict, source: str = "config") -> "TrainConfig":
+    def from_dict(cls, spec: dict, source: str = "config") -> TrainConfig:
         return config_files.build(cls, spec, source)
 
     @classmethod
-    def load(cls, path: Path) -> "TrainConfig":
+    def load(cls, path: Path) -> TrainConfig:
         return cls.from_dict(config_files.read_file(path), str(path))
 
 

@@ -21,12 +21,12 @@ class Moments:
     m2: np.ndarray  # sum of squared deviations from the mean
 
     @classmethod
-    def of(cls, values: np.ndarray) -> "Moments":
+    def of(cls, values: np.ndarray) -> Moments:
         values = np.asarray(values, dtype=np.float64)
         mean = values.mean(axis=0)
         return cls(len(values), mean, ((values - mean) ** 2).sum(axis=0))
 
-    def merge(self, other: "Moments") -> "Moments":
+    def merge(self, other: Moments) -> Moments:
         count = self.count + other.count
         delta = other.mean - self.mean
         mean = self.mean + delta * (other.count / count)
@@ -49,7 +49,7 @@ class ObsNormalizer:
         }
 
     @classmethod
-    def from_moments(cls, moments: dict[str, Moments]) -> "ObsNormalizer":
+    def from_moments(cls, moments: dict[str, Moments]) -> ObsNormalizer:
         return cls({k: {"mean": m.mean.tolist(), "std": m.std.tolist()} for k, m in moments.items()})
 
     def __call__(self, key: str, values: np.ndarray) -> np.ndarray:

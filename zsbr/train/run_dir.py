@@ -15,8 +15,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from zsbr.storage.atomic import atomic_output
 from zsbr.errors import ZsbrError
+from zsbr.storage.atomic import atomic_output
 
 CONFIG_FILE = "config.json"
 SELECTION_FILE = "selection.json"

@@ -7,9 +7,8 @@ row groups holding the selected episodes are decoded, and only the needed column
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import io
+from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
