@@ -39,8 +39,12 @@ def option(
     positional: bool = False,
 ):
     """A dataclass field with its flag's help (and choices, metavar, positional) in its metadata."""
-    metadata = {"help": help, "choices": None if choices is None else tuple(choices), "metavar": metavar,
-                "positional": positional}
+    metadata = {
+        "help": help,
+        "choices": None if choices is None else tuple(choices),
+        "metavar": metavar,
+        "positional": positional,
+    }
     return dataclasses.field(default=default, metadata=metadata)
 
 

@@ -35,7 +35,11 @@ class EvalJobConfig:
 
     @property
     def checkpoint_path(self) -> Path:
-        return Path(self.checkpoint) if self.checkpoint else Path(self.run) / run_dir.CHECKPOINT_DIR / run_dir.LAST_CHECKPOINT
+        return (
+            Path(self.checkpoint)
+            if self.checkpoint
+            else Path(self.run) / run_dir.CHECKPOINT_DIR / run_dir.LAST_CHECKPOINT
+        )
 
     def resolved_env_meta(self) -> dict:
         if self.env_meta:
