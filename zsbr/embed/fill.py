@@ -83,6 +83,8 @@ def fill_missing_crops(warehouse, requests: pa.Table, clips=None, device="cpu", 
     """
     started = time.perf_counter()
     batch_size = frames_per_batch(batch_size, device)
+    if batch_size < 1:
+        raise ZsbrError(f"fill batch_size = {batch_size}: must be at least 1")
     missing = [c for c in REQUEST_COLUMNS if c not in requests.column_names]
     if missing:
         raise ZsbrError(f"missing-crop requests lack column(s) {missing}")
