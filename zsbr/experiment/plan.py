@@ -113,8 +113,14 @@ class Plan:
         return [self.expert(t, s) for t in tasks for s in self.experiment.sizes.dataset_seeds]
 
     def retrievals(self) -> list[tuple[Cell, Instance]]:
-        return [(c, self.instance(c.group.dataset, s)) for c in self.cells if c.retrieves
-                for s in self.experiment.sizes.dataset_seeds]
+        """Each retrieval once: a retrieved cell on each dataset seed, unless an earlier cell makes the
+        same retrieval task on the same dataset (one row of two tables)."""
+        found = {}
+        for cell in (c for c in self.cells if c.retrieves):
+            for seed in self.experiment.sizes.dataset_seeds:
+                instance = self.instance(cell.group.dataset, seed)
+                found.setdefault((self.retrieval_task(cell), instance.name), (cell, instance))
+        return list(found.values())
 
     def runs(self) -> list[Run]:
         sizes = self.experiment.sizes

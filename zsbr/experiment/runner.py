@@ -1,4 +1,5 @@
-"""Run an experiment: data, embeddings, retrievals, then every training run, then the results.
+"""Run an experiment: data, embeddings, retrievals (each with its page), then every training run,
+then the results.
 
 Each stage finishes before the next starts; training runs go `workers` at a time, each in a
 process of its own (one torch thread each by the short config). A failed run does not stop the
@@ -17,7 +18,7 @@ from pathlib import Path
 
 from zsbr import log
 from zsbr.errors import ZsbrError
-from zsbr.experiment import results, stages
+from zsbr.experiment import collect, results, stages
 from zsbr.experiment.config import load
 from zsbr.experiment.plan import Plan
 from zsbr.storage.warehouse import Warehouse
@@ -79,6 +80,8 @@ def run_experiment(warehouse: Warehouse, job: ExperimentJob, progress: bool = Tr
     for cell in forced:
         shutil.rmtree(plan.runs_dir / cell.id, ignore_errors=True)
 
+    folder = Path(job.reports) / experiment.name / experiment.preset
+
     _stage("data: generate, render the last frames a retrieval scores, ingest")
     rendered = plan.rendered()
     for instance in [*plan.instances(), *plan.experts()]:
@@ -92,9 +95,10 @@ def run_experiment(warehouse: Warehouse, job: ExperimentJob, progress: bool = Tr
         _stage("embed: detector candidates, crops and CLIP embeddings, once per frame and model pair")
         for model_name, instance in dict.fromkeys((c.row.models, i) for c, i in retrievals):
             _say(stages.embed(warehouse, instance, experiment.models[model_name], experiment.camera, progress))
-        _stage("retrieve: each row's task on each dataset seed")
+        _stage("retrieve: each row's task on each dataset seed, and its page")
         for cell, instance in retrievals:
             _say(stages.retrieve(warehouse, plan, cell, instance))
+            _say(stages.report(warehouse, plan, cell, instance, folder / "retrievals"))
 
     runs = plan.runs()
     failed = []
@@ -103,11 +107,10 @@ def run_experiment(warehouse: Warehouse, job: ExperimentJob, progress: bool = Tr
         failed = _train_all(warehouse, plan, runs, job.workers, progress)
 
     _stage("results")
-    collected = results.collect(warehouse, plan)
-    folder = Path(job.reports) / experiment.name / experiment.preset
+    collected = collect.collect(warehouse, plan)
     written = results.write(collected, folder)
     summary = ExperimentSummary(experiment.name, experiment.preset, len(plan.cells), len(runs),
-                                time.perf_counter() - started, written, any(c["tiny"] for c in collected["cells"]), failed)
+                                time.perf_counter() - started, written, collected.tiny, failed)
     if failed:
         raise ZsbrError(f"{summary}\n{len(failed)} run(s) failed; rerun the same command to continue")
     return summary

@@ -113,6 +113,15 @@ def retrieve(warehouse: Warehouse, plan: Plan, cell, instance: Instance) -> str:
     return f"{filled}\n{run_retrieval(warehouse, replace(config, skip_incomplete=False))}"
 
 
+def report(warehouse: Warehouse, plan: Plan, cell, instance: Instance, folder: Path) -> str:
+    """The retrieval's HTML page, as `zsbr report` writes it (rewritten: it shows the retrieval as it is)."""
+    from zsbr.retrieve.report import write_report
+
+    task = plan.retrieval_task(cell)
+    with db.read(warehouse) as con:
+        return f"wrote {write_report(con, task, instance.name, folder / f'{task}_{instance.name}.html')}"
+
+
 def _user_tasks(con):
     from zsbr.retrieve.tasks import list_tasks
 
