@@ -9,6 +9,6 @@ cli.py         `zsbr ingest FORMAT PATH --dataset D`
 """
 
 from zsbr.ingest.config import FORMATS, IngestConfig
-from zsbr.ingest.job import ENGINES, IngestSummary, ingest_source
+from zsbr.ingest.job import IngestSummary, ingest_source
 
-__all__ = ["ENGINES", "FORMATS", "IngestConfig", "IngestSummary", "ingest_source"]
+__all__ = ["FORMATS", "IngestConfig", "IngestSummary", "ingest_source"]

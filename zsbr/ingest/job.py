@@ -10,6 +10,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from zsbr.engines import check_engine
 from zsbr.errors import ZsbrError
 from zsbr.ingest.config import IngestConfig
 from zsbr.ingest.readers import open_reader
@@ -71,9 +72,6 @@ def _up_to_date(warehouse: Warehouse, config: IngestConfig, source: dict) -> Ing
     return IngestSummary(config.dataset, source["source_id"], source["source_format"], manifest["counts"], [], 0.0, True)
 
 
-ENGINES = ("local", "ray")
-
-
 def ingest_source(
     warehouse: Warehouse, config: IngestConfig, progress: bool = True, force: bool = False, engine: str = "local",
     workers: int | None = None, address: str | None = None,
@@ -86,10 +84,7 @@ def ingest_source(
     one), each writing its part of the partition this process commits (zsbr.ingest.ray_engine).
     How it was read is no part of the source's config: the rows are the same.
     """
-    if engine not in ENGINES:
-        raise ZsbrError(f"ingest engine {engine!r}: expected one of {ENGINES}")
-    if engine == "local" and (workers is not None or address is not None):
-        raise ZsbrError("ingest workers and address: options of --engine ray only")
+    check_engine("ingest", engine, {"workers": workers is not None, "address": address is not None})
     if workers is not None and workers < 1:
         raise ZsbrError(f"ingest workers = {workers}: must be at least 1")
     started = time.perf_counter()
