@@ -16,8 +16,11 @@ from zsbr.storage.warehouse import Warehouse
 
 # Fixture modules shared by the whole suite: tiny_models (session-scoped tiny CLIP/OWL-ViT/OWLv2),
 # ray_cluster (session-scoped local Ray, 2 CPUs), small_disk (a size-limited filesystem), wheel
-# (zsbr built as a wheel, once per session).
-pytest_plugins = ["tests.fixtures.models", "tests.fixtures.ray_cluster", "tests.fixtures.disk", "tests.fixtures.wheel"]
+# (zsbr built as a wheel, once per session), cached_template / cached_warehouse (ingested and
+# embedded with the tiny models, once per session; a private copy per test).
+pytest_plugins = [
+    "tests.fixtures.models", "tests.fixtures.ray_cluster", "tests.fixtures.disk", "tests.fixtures.wheel", "tests.fixtures.cached",
+]
 
 
 @pytest.fixture

@@ -36,6 +36,8 @@ COMMANDS = {
     "task": "zsbr.retrieve.cli",
     "retrieve": "zsbr.retrieve.cli",
     "report": "zsbr.retrieve.cli",
+    "search": "zsbr.search.cli",
+    "index": "zsbr.search.cli",
     "export": "zsbr.export.cli",
     "experiment": "zsbr.experiment.cli",
 }

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.retrieve.conftest import K_CROP
+from tests.fixtures.cached import K_CROP
 from zsbr.embed.config import EmbedConfig
 from zsbr.embed.fill import fill_missing_crops
 from zsbr.embed.job import run_embed

@@ -14,6 +14,8 @@ every format below FORMAT_VERSION has its step). The formats:
   rows name the frame and box each decision shows, retrieval_tasks records the task that decided.
 - 4: the cache's vectors in files under vectors/ (vector_files), cache rows with vector_id and an
   integer frame_id (frame_keys), no primary-key indexes on the cache tables and retrievals, frame_scores.
+- 5: the search tables: vector_indexes (approximate indexes under indexes/), searches and
+  search_hits (`zsbr search`).
 
 Every step is frozen code, written for its format: it runs the CREATE TABLE statements of the
 tables as they were at that format (FORMAT_TABLES, from schemas/*.json at the commits above) and
@@ -42,6 +44,7 @@ import numpy as np
 import pyarrow as pa
 
 from zsbr.errors import ZsbrError
+
 
 def _create(table: str, *parts: str) -> str:
     """A frozen CREATE TABLE statement from its column (and key) clauses."""
@@ -390,4 +393,38 @@ def _move_vectors_4(con, warehouse, table: str, vector_column: str, model_column
     return pa.table({"row_id": row_ids, "vector_id": np.arange(count, dtype=np.int64)})
 
 
-MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3, 3: _migrate_3_to_4}  # from version N to N + 1
+# --- 4 -> 5 ----------------------------------------------------------------------------------
+
+FORMAT_TABLES[5] = {  # schemas/*.json at the commit that made format 5: the search tables
+    **FORMAT_TABLES[4],
+    "vector_indexes": """
+        CREATE TABLE IF NOT EXISTS "vector_indexes" (
+            "table_name" VARCHAR NOT NULL, "model_key" VARCHAR NOT NULL, "file" VARCHAR NOT NULL,
+            "vector_file" VARCHAR NOT NULL, "count_vectors" BIGINT NOT NULL, "count_indexed" BIGINT NOT NULL,
+            "factory" VARCHAR NOT NULL, "nprobe" INTEGER NOT NULL, "built_at" TIMESTAMP WITH TIME ZONE NOT NULL,
+            PRIMARY KEY ("table_name", "model_key")
+        )""",
+    "searches": """
+        CREATE TABLE IF NOT EXISTS "searches" (
+            "search_id" VARCHAR NOT NULL, "mode" VARCHAR NOT NULL, "query" VARCHAR NOT NULL, "unit" VARCHAR NOT NULL,
+            "dataset" VARCHAR NOT NULL, "camera" VARCHAR, "where_sql" VARCHAR, "top_k" INTEGER NOT NULL,
+            "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL, "is_tiny_random" BOOLEAN NOT NULL,
+            "method" VARCHAR NOT NULL, "count_hits" INTEGER NOT NULL, "searched_at" TIMESTAMP WITH TIME ZONE NOT NULL,
+            PRIMARY KEY ("search_id")
+        )""",
+    "search_hits": f"""
+        CREATE TABLE IF NOT EXISTS "search_hits" (
+            "search_id" VARCHAR NOT NULL, "rank" INTEGER NOT NULL, {_KEY_4}, "kind" VARCHAR NOT NULL,
+            "box_rank" INTEGER, "box_xyxy" FLOAT[], "score" DOUBLE NOT NULL, "logit" DOUBLE, "num_steps" INTEGER,
+            PRIMARY KEY ("search_id", "rank")
+        )""",
+}
+
+
+def _migrate_4_to_5(con, warehouse) -> None:
+    """Format 5: the search tables, empty (`zsbr index` and `zsbr search` fill them)."""
+    for table in ("vector_indexes", "searches", "search_hits"):
+        con.execute(FORMAT_TABLES[5][table])
+
+
+MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3, 3: _migrate_3_to_4, 4: _migrate_4_to_5}  # from version N to N + 1

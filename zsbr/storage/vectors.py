@@ -42,10 +42,14 @@ _WIDEN_ROWS = 4096  # fp16 / int8 rows widened to float32 at a time
 _APPEND_LOCK = threading.Lock()  # appends of one process's threads (processes: DuckDB's write lock)
 
 
+def model_digest(model_key: str) -> str:
+    """A model key as a file name: it is long and holds '/', so it is hashed."""
+    return hashlib.sha256(model_key.encode()).hexdigest()[:20]
+
+
 def file_name(table: str, model_key: str, dtype: str) -> str:
-    """The file's path under vectors/: the model key is long and holds '/', so it is hashed."""
-    digest = hashlib.sha256(model_key.encode()).hexdigest()[:20]
-    return f"{table}/{digest}-{dtype}.bin"
+    """The file's path under vectors/."""
+    return f"{table}/{model_digest(model_key)}-{dtype}.bin"
 
 
 def root_of(con) -> Path | None:
@@ -84,7 +88,8 @@ def check_dtype(dtype: str) -> str:
     return dtype
 
 
-def _file_row(con, table: str, model_key: str):
+def file_row(con, table: str, model_key: str):
+    """(file, dim, dtype, count_vectors) of (table, model_key) in `con`'s snapshot, or None."""
     rows = con.execute(
         "SELECT file, dim, dtype, count_vectors FROM vector_files WHERE table_name = ? AND model_key = ?",
         [table, model_key],
@@ -103,7 +108,7 @@ def append(con, root: Path, table: str, model_key: str, vectors: np.ndarray, dty
     vectors = np.asarray(vectors)
     if vectors.ndim != 2:
         raise ZsbrError(f"{table} vectors: expected a 2-D array, got shape {vectors.shape}")
-    row = _file_row(con, table, model_key)
+    row = file_row(con, table, model_key)
     if row is None:
         dtype = check_dtype(dtype or DEFAULT_DTYPE)
         name, dim, stored_dtype, count = file_name(table, model_key, dtype), vectors.shape[1], dtype, 0
@@ -217,7 +222,7 @@ class VectorFile:
 
 def open_file(con, root: Path | None, table: str, model_key: str) -> VectorFile:
     """The committed vectors of (table, model_key) in `con`'s snapshot (none: an empty file)."""
-    row = _file_row(con, table, model_key)
+    row = file_row(con, table, model_key)
     if row is None or not row[3] or root is None:
         return VectorFile(None, DEFAULT_DTYPE, row[1] if row else 0, 0)
     name, dim, dtype, count = row
