@@ -22,19 +22,29 @@ def register(subparsers, common) -> None:
     add.add_argument("--detector", default=None, help="detector name or directory (default: the catalog's)")
     add.add_argument("--clip", default=None, help="CLIP name or directory (default: the catalog's)")
     add.add_argument(
-        "--threshold", type=float, default=None,
+        "--threshold",
+        type=float,
+        default=None,
         help="detection score threshold (default: 0 for an OWLv2 detector, else 0.1)",
     )
     add.add_argument("--frame-rule", default=None, help="last (default) | mean_last:N | max")
     add.add_argument("--camera", default=None, help="camera to score (default: the dataset's only one)")
-    add.add_argument("--crop", default=None, choices=CROPS, help="box (default) | whole: ablation, CLIP on the whole frame")
     add.add_argument(
-        "--no-detection-rule", default=None, choices=NO_DETECTION_RULES,
+        "--crop", default=None, choices=CROPS, help="box (default) | whole: ablation, CLIP on the whole frame"
+    )
+    add.add_argument(
+        "--no-detection-rule",
+        default=None,
+        choices=NO_DETECTION_RULES,
         help="what an undetected frame means: failure (default) | whole_image (the paper's early variant)",
     )
     add.add_argument("--replace", action="store_true", help="overwrite a user task of the same name")
     add.set_defaults(func=run_task)
-    for name, text in (("list", "list catalog and user tasks"), ("show", "show one task"), ("remove", "remove a user task")):
+    for name, text in (
+        ("list", "list catalog and user tasks"),
+        ("show", "show one task"),
+        ("remove", "remove a user task"),
+    ):
         parser = actions.add_parser(name, parents=[common], help=text)
         if name != "list":
             parser.add_argument("name")
@@ -45,9 +55,12 @@ def register(subparsers, common) -> None:
     retrieve.add_argument("--metrics", action="store_true", help="print accuracy, precision, recall, F1")
     retrieve.set_defaults(func=run_retrieve)
 
-    report = subparsers.add_parser("report", parents=[common], help="write an HTML page to inspect a retrieval")
-    report.add_argument("task")
-    report.add_argument("--dataset", required=True)
+    report = subparsers.add_parser(
+        "report", parents=[common], help="write an HTML page to inspect a retrieval (or a search: --search)"
+    )
+    report.add_argument("task", nargs="?", help="the task whose retrieval on --dataset to show")
+    report.add_argument("--dataset", help="the dataset retrieved from (with TASK)")
+    report.add_argument("--search", metavar="SEARCH_ID", help="show this search's hits instead (searches.search_id)")
     report.add_argument("--out", required=True, help="HTML file to write")
     report.add_argument("--gallery", type=int, default=6, help="episodes shown at each end of the margin order")
     report.set_defaults(func=run_report)
@@ -61,8 +74,12 @@ def run_task(args) -> int:
     try:
         if args.action == "add":
             given = config_fields(
-                tasks.Task, args, exclude=("origin",),
-                detect_prompts=args.detect, success_prompts=args.success, failure_prompts=args.failure,
+                tasks.Task,
+                args,
+                exclude=("origin",),
+                detect_prompts=args.detect,
+                success_prompts=args.success,
+                failure_prompts=args.failure,
             )
             task = tasks.Task(**catalog.with_defaults(given))
             tasks.add_task(con, task, replace=args.replace)
@@ -95,9 +112,17 @@ def run_retrieve(args) -> int:
 
 
 def run_report(args) -> int:
+    from zsbr.errors import ZsbrError
     from zsbr.retrieve.report import write_report
 
+    if (args.search is None) == (args.task is None) or (args.task is not None) != (args.dataset is not None):
+        raise ZsbrError("zsbr report: give TASK --dataset DATASET (a retrieval) or --search SEARCH_ID (a search)")
     with db.read(Warehouse(args.warehouse)) as con:
-        path = write_report(con, args.task, args.dataset, args.out, gallery=args.gallery)
+        if args.search is not None:
+            from zsbr.search.gallery import write_search_page
+
+            path = write_search_page(con, args.search, args.out)
+        else:
+            path = write_report(con, args.task, args.dataset, args.out, gallery=args.gallery)
     print(f"wrote {path}")
     return 0

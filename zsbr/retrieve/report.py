@@ -48,7 +48,7 @@ LEFT JOIN crops USING (dataset, episode_id, step_index, camera, detector_key, ra
 JOIN frames USING (dataset, episode_id, step_index, camera)
 """
 
-_STYLE = """
+STYLE = """
 body { font-family: sans-serif; margin: 2em; color: #222; }
 table { border-collapse: collapse; margin: 1em 0; }
 td, th { border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: right; }
@@ -62,7 +62,7 @@ th { background: #f3f3f3; }
 """
 
 
-def _png_data_uri(image) -> str:
+def png_data_uri(image) -> str:
     buffer = io.BytesIO()
     image.save(buffer, format="PNG")
     return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()
@@ -93,7 +93,9 @@ def histogram_svg(groups: dict[str, list[float]], colors: dict[str, str], bins: 
                     f"{count} in [{low + b * width:.4f}, {low + (b + 1) * width:.4f})</title></rect>"
                 )
     zero = pad + (0.0 - low) / (width * bins) * (w - 2 * pad)
-    parts.append(f'<line x1="{zero:.1f}" y1="{pad / 2}" x2="{zero:.1f}" y2="{h - pad}" stroke="#000" stroke-dasharray="4"/>')
+    parts.append(
+        f'<line x1="{zero:.1f}" y1="{pad / 2}" x2="{zero:.1f}" y2="{h - pad}" stroke="#000" stroke-dasharray="4"/>'
+    )
     parts.append(f'<line x1="{pad}" y1="{h - pad}" x2="{w - pad}" y2="{h - pad}" stroke="#000"/>')
     parts.append(f'<text x="{pad}" y="{h - 10}" font-size="11">{low:.4f}</text>')
     parts.append(f'<text x="{w - pad}" y="{h - 10}" font-size="11" text-anchor="end">{high:.4f}</text>')
@@ -107,22 +109,28 @@ def histogram_svg(groups: dict[str, list[float]], colors: dict[str, str], bins: 
     return "".join(parts)
 
 
-def _card(row: dict) -> str:
+def frame_with_box(image: bytes, box_xyxy) -> tuple:
+    """(the frame, the frame drawn up to ~256 px with `box_xyxy` outlined, or as it is for None)."""
     from PIL import Image, ImageDraw
 
-    frame = Image.open(io.BytesIO(row["image"])).convert("RGB")
+    frame = Image.open(io.BytesIO(image)).convert("RGB")
     scale = max(1, 256 // max(frame.size))  # small robot frames are drawn up to ~256 px
+    big = frame.resize((frame.width * scale, frame.height * scale), Image.NEAREST)
+    if box_xyxy is not None:
+        x0, y0, x1, y1 = (v * scale for v in box_xyxy)
+        draw = ImageDraw.Draw(big)  # dark outside, bright inside: visible on any frame
+        draw.rectangle((x0 - 1, y0 - 1, x1 + 1, y1 + 1), outline=(0, 0, 0), width=3)
+        draw.rectangle((x0, y0, x1, y1), outline=(255, 230, 0), width=1)
+    return frame, big
+
+
+def _card(row: dict) -> str:
+    frame, big = frame_with_box(row["image"], row["box_xyxy"])
     crop_html = "<em>whole frame scored</em>" if row["is_whole_image"] else "<em>crop not cached</em>"
     if row["crop_xyxy"] is not None and not row["is_whole_image"]:
         crop = frame.crop(tuple(row["crop_xyxy"]))
         factor = max(1, 96 // max(crop.size))
-        crop_html = f'<img alt="crop" src="{_png_data_uri(crop.resize((crop.width * factor, crop.height * factor)))}">'
-    big = frame.resize((frame.width * scale, frame.height * scale), Image.NEAREST)
-    if row["box_xyxy"] is not None:
-        x0, y0, x1, y1 = (v * scale for v in row["box_xyxy"])
-        draw = ImageDraw.Draw(big)  # dark outside, bright inside: visible on any frame
-        draw.rectangle((x0 - 1, y0 - 1, x1 + 1, y1 + 1), outline=(0, 0, 0), width=3)
-        draw.rectangle((x0, y0, x1, y1), outline=(255, 230, 0), width=1)
+        crop_html = f'<img alt="crop" src="{png_data_uri(crop.resize((crop.width * factor, crop.height * factor)))}">'
     label = {True: "success", False: "failure", None: "unlabelled"}[row["success_label"]]
     margin = "n/a" if row["margin"] is None else f"{row['margin']:+.4f}"
 
@@ -131,13 +139,13 @@ def _card(row: dict) -> str:
 
     return (
         f'<div class="card"><b>{html.escape(row["episode_id"])}</b> step {row["step_index"]}<br>'
-        f'margin {margin}, score {row["score"]:.3f}<br>{flag(row["is_detected"], "detected")}, '
-        f'{flag(row["is_retrieved"], "retrieved")}, truth: {label}<br>'
-        f'<img alt="frame with chosen box" src="{_png_data_uri(big)}"> {crop_html}</div>'
+        f"margin {margin}, score {row['score']:.3f}<br>{flag(row['is_detected'], 'detected')}, "
+        f"{flag(row['is_retrieved'], 'retrieved')}, truth: {label}<br>"
+        f'<img alt="frame with chosen box" src="{png_data_uri(big)}"> {crop_html}</div>'
     )
 
 
-def _table(rows: list[tuple[str, object]]) -> str:
+def html_table(rows: list[tuple[str, object]]) -> str:
     def show(value) -> str:
         if isinstance(value, float):
             return f"{value:.3f}"
@@ -162,8 +170,10 @@ def render_report(con, task_name: str, dataset: str, gallery: int = 6) -> str:
     ).fetchall()
     unrecorded = sum(1 for d in decisions if d[3] is None)
     if unrecorded:
-        notes.append(f"{unrecorded} decision(s) were written before zsbr recorded the frame each one shows: the "
-                     "gallery leaves them out. Rerun `zsbr retrieve` to show them.")
+        notes.append(
+            f"{unrecorded} decision(s) were written before zsbr recorded the frame each one shows: the "
+            "gallery leaves them out. Rerun `zsbr retrieve` to show them."
+        )
     groups = {"success": [], "failure": [], "unlabelled": []}
     for _, margin, label, _ in decisions:
         if margin is not None and math.isfinite(margin):
@@ -178,12 +188,16 @@ def render_report(con, task_name: str, dataset: str, gallery: int = 6) -> str:
     highest = "".join(_card(rows[e]) for e in with_margin[:gallery] if e in rows)
     lowest = "".join(_card(rows[e]) for e in with_margin[::-1][:gallery] if e in rows)
     tiny = tiny_models(con, [metrics["detector_key"], metrics["clip_key"]])
-    banners = [
-        f'<p class="warning">Tiny random-weight models ({html.escape(", ".join(tiny))}): these scores are '
-        "meaningless; the page only shows that the pipeline runs.</p>"
-    ] if tiny else []
+    banners = (
+        [
+            f'<p class="warning">Tiny random-weight models ({html.escape(", ".join(tiny))}): these scores are '
+            "meaningless; the page only shows that the pipeline runs.</p>"
+        ]
+        if tiny
+        else []
+    )
     banners += [f'<p class="live">{html.escape(note)}</p>' for note in notes]
-    prompts = _table(
+    prompts = html_table(
         [
             ("detect", " | ".join(task.detect_prompts)),
             ("success", " | ".join(task.success_prompts)),
@@ -194,14 +208,28 @@ def render_report(con, task_name: str, dataset: str, gallery: int = 6) -> str:
             ("clip", metrics["clip_key"]),
         ]
     )
-    metric_rows = _table(
-        [(k, metrics[k]) for k in ("count_episodes", "count_labelled", "count_successes", "count_retrieved",
-                                   "accuracy", "precision", "recall", "f1", "count_true_positives",
-                                   "count_false_positives", "count_false_negatives", "count_true_negatives")]
+    metric_rows = html_table(
+        [
+            (k, metrics[k])
+            for k in (
+                "count_episodes",
+                "count_labelled",
+                "count_successes",
+                "count_retrieved",
+                "accuracy",
+                "precision",
+                "recall",
+                "f1",
+                "count_true_positives",
+                "count_false_positives",
+                "count_false_negatives",
+                "count_true_negatives",
+            )
+        ]
     )
     title = f"zsbr retrieval: {task_name} on {dataset}"
     return f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title><style>{_STYLE}</style></head>
+<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title><style>{STYLE}</style></head>
 <body>
 <h1>{html.escape(title)}</h1>
 {"".join(banners)}
