@@ -77,14 +77,20 @@ class BaselineError(RuntimeError):
 def add_baseline_argument(parser) -> None:
     """`--baseline REV`, repeatable: the commits to run the same bench on, beside HEAD."""
     parser.add_argument(
-        "--baseline", action="append", default=[], metavar="REV",
+        "--baseline",
+        action="append",
+        default=[],
+        metavar="REV",
         help="also run this bench at git revision REV (a worktree under ../bench-worktrees) and print "
-             "the figures side by side with HEAD's; repeatable (see bench/baseline.py)",
+        "the figures side by side with HEAD's; repeatable (see bench/baseline.py)",
     )
     parser.add_argument(
-        "--baseline-rounds", type=int, default=1, metavar="N",
+        "--baseline-rounds",
+        type=int,
+        default=1,
+        metavar="N",
         help="with --baseline: N rounds, alternating the order (HEAD, REV..., then REV..., HEAD); "
-             "each figure the median of its revision's runs",
+        "each figure the median of its revision's runs",
     )
 
 
@@ -143,15 +149,22 @@ def options(script: Path) -> dict[str, bool]:
     read from the literals of its `add_argument` calls."""
     found: dict[str, bool] = {}
     for node in ast.walk(ast.parse(script.read_text(), str(script))):
-        if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
-                and node.func.attr == "add_argument"):
+        if not (
+            isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "add_argument"
+        ):
             continue
         names = [a.value for a in node.args if isinstance(a, ast.Constant) and isinstance(a.value, str)]
         keywords = {k.arg: k.value for k in node.keywords}
         action = keywords.get("action")
         nargs = keywords.get("nargs")
         flag = isinstance(action, ast.Constant) and action.value in (
-            "store_true", "store_false", "store_const", "count", "help", "version")
+            "store_true",
+            "store_false",
+            "store_const",
+            "count",
+            "help",
+            "version",
+        )
         flag |= isinstance(nargs, ast.Constant) and nargs.value == 0
         for name in names:
             if name.startswith("-"):
@@ -218,10 +231,20 @@ def _pump(stream, sink, kept: list[str]) -> None:
             sink.flush()
 
 
-def run_revision(root: Path, script: str, argv: Sequence[str], *, label: str, info: dict,
-                 output: str | None = None, parse_stdout: Callable[[str], dict | None] | None = None,
-                 python: str | None = None, echo: bool = True, dropped: Sequence[str] = (),
-                 timeout: float | None = None) -> dict:
+def run_revision(
+    root: Path,
+    script: str,
+    argv: Sequence[str],
+    *,
+    label: str,
+    info: dict,
+    output: str | None = None,
+    parse_stdout: Callable[[str], dict | None] | None = None,
+    python: str | None = None,
+    echo: bool = True,
+    dropped: Sequence[str] = (),
+    timeout: float | None = None,
+) -> dict:
     """Run `root`/`script` with `argv` in a subprocess importing `root`'s zsbr; its record.
 
     The record: label, rev, sha, subject (and dirty for HEAD), root, script, argv, dropped,
@@ -246,9 +269,18 @@ def run_revision(root: Path, script: str, argv: Sequence[str], *, label: str, in
     before = _json_files(root / "bench" / "out")
     if output and (wanted := root / output).is_file():
         before[wanted] = (wanted.stat().st_mtime_ns, wanted.stat().st_size)
-    record = {"label": label, **info, "root": str(root), "script": script, "argv": list(argv),
-              "dropped": list(dropped), "python": python, **imported,
-              "started_at": _now(), "load_start": _load()}
+    record = {
+        "label": label,
+        **info,
+        "root": str(root),
+        "script": script,
+        "argv": list(argv),
+        "dropped": list(dropped),
+        "python": python,
+        **imported,
+        "started_at": _now(),
+        "load_start": _load(),
+    }
     if echo:
         short = info["sha"][:7] + (" + uncommitted changes" if info.get("dirty") else "")
         print(f"=== {label} ({short}: {info['subject'][:72]}) : {script} {' '.join(argv)}", flush=True)
@@ -256,8 +288,9 @@ def run_revision(root: Path, script: str, argv: Sequence[str], *, label: str, in
             print(f"=== {label}: dropped {' '.join(dropped)} (its {script} does not define it)", flush=True)
         print(f"=== {label}: zsbr from {imported['zsbr_file']}, load average {record['load_start']}", flush=True)
     began = time.perf_counter()
-    process = subprocess.Popen([python, str(path), *argv], cwd=root, env=env, text=True,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    process = subprocess.Popen(
+        [python, str(path), *argv], cwd=root, env=env, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
     lines: list[str] = []
     errors: list[str] = []
     pump = threading.Thread(target=_pump, args=(process.stderr, sys.stderr if echo else None, errors), daemon=True)
@@ -269,8 +302,9 @@ def run_revision(root: Path, script: str, argv: Sequence[str], *, label: str, in
         process.kill()
         returncode = process.wait()
     pump.join()
-    record.update(seconds=round(time.perf_counter() - began, 2), ended_at=_now(), load_end=_load(),
-                  returncode=returncode)
+    record.update(
+        seconds=round(time.perf_counter() - began, 2), ended_at=_now(), load_end=_load(), returncode=returncode
+    )
     stdout = "".join(lines)
     record["stdout"] = stdout[-20000:]
     record["stderr_tail"] = "".join(errors)[-4000:]
@@ -278,8 +312,11 @@ def run_revision(root: Path, script: str, argv: Sequence[str], *, label: str, in
     if returncode == 0:
         record["output"], record["result"] = _result(root, before, output, stdout, parse_stdout)
     if echo:
-        print(f"=== {label}: exit {returncode} after {record['seconds']:.0f} s, load average {record['load_end']}"
-              + (f", read {record['output']}" if record["output"] else ""), flush=True)
+        print(
+            f"=== {label}: exit {returncode} after {record['seconds']:.0f} s, load average {record['load_end']}"
+            + (f", read {record['output']}" if record["output"] else ""),
+            flush=True,
+        )
     return record
 
 
@@ -314,9 +351,19 @@ def _relative(script: str | Path, repo: Path) -> str:
     return str(path)
 
 
-def run_baseline(rev: str, script: str, argv: list[str], *, repo: Path = ROOT, worktrees: Path | None = None,
-                 output: str | None = None, parse_stdout: Callable[[str], dict | None] | None = None,
-                 python: str | None = None, echo: bool = True, timeout: float | None = None) -> dict:
+def run_baseline(
+    rev: str,
+    script: str,
+    argv: list[str],
+    *,
+    repo: Path = ROOT,
+    worktrees: Path | None = None,
+    output: str | None = None,
+    parse_stdout: Callable[[str], dict | None] | None = None,
+    python: str | None = None,
+    echo: bool = True,
+    timeout: float | None = None,
+) -> dict:
     """Run revision `rev`'s own copy of `script` (a path in `repo`) with `argv` in its worktree.
 
     argv loses --baseline and the options that revision's script does not define (said in the
@@ -332,20 +379,49 @@ def run_baseline(rev: str, script: str, argv: list[str], *, repo: Path = ROOT, w
         raise BaselineError(f"{rev} ({info['sha'][:12]}) has no {script}")
     current = repo / script
     kept, dropped = adapt_argv(strip_baseline(argv), current if current.is_file() else old, old)
-    return run_revision(root, script, kept, label=rev, info=info, output=output, parse_stdout=parse_stdout,
-                        python=python, echo=echo, dropped=dropped, timeout=timeout)
+    return run_revision(
+        root,
+        script,
+        kept,
+        label=rev,
+        info=info,
+        output=output,
+        parse_stdout=parse_stdout,
+        python=python,
+        echo=echo,
+        dropped=dropped,
+        timeout=timeout,
+    )
 
 
-def run_head(script: str, argv: list[str], *, repo: Path = ROOT, output: str | None = None,
-             parse_stdout: Callable[[str], dict | None] | None = None, python: str | None = None,
-             echo: bool = True, timeout: float | None = None) -> dict:
+def run_head(
+    script: str,
+    argv: list[str],
+    *,
+    repo: Path = ROOT,
+    output: str | None = None,
+    parse_stdout: Callable[[str], dict | None] | None = None,
+    python: str | None = None,
+    echo: bool = True,
+    timeout: float | None = None,
+) -> dict:
     """The same as `run_baseline`, for this checkout's working tree (label HEAD; dirty: whether it
     has uncommitted changes or untracked files, which the run includes)."""
     repo = Path(repo).resolve()
     info = revision("HEAD", repo)
     info["dirty"] = bool(_git(repo, "status", "--porcelain"))
-    return run_revision(repo, _relative(script, repo), strip_baseline(argv), label="HEAD", info=info, output=output,
-                        parse_stdout=parse_stdout, python=python, echo=echo, timeout=timeout)
+    return run_revision(
+        repo,
+        _relative(script, repo),
+        strip_baseline(argv),
+        label="HEAD",
+        info=info,
+        output=output,
+        parse_stdout=parse_stdout,
+        python=python,
+        echo=echo,
+        timeout=timeout,
+    )
 
 
 def _value(figure: Figure, runs: list[dict]):
@@ -385,10 +461,12 @@ def side_by_side(columns: Sequence[dict | Sequence[dict]], figures: list[Figure]
         many = f" (median of {len(runs)} runs)" if len(runs) > 1 else ""
         lines.append(f"{first['label']}: {sha} {first['subject'][:80]}{many}")
         for run in runs:
-            lines.append(f"    {run['started_at']} .. {run['ended_at']} ({run['seconds']:.0f} s), load average "
-                         f"{' '.join(map(str, run['load_start']))} -> {' '.join(map(str, run['load_end']))}; "
-                         f"exit {run['returncode']}; zsbr {run['zsbr_file']}"
-                         + (f"; dropped {' '.join(run['dropped'])}" if run.get("dropped") else ""))
+            lines.append(
+                f"    {run['started_at']} .. {run['ended_at']} ({run['seconds']:.0f} s), load average "
+                f"{' '.join(map(str, run['load_start']))} -> {' '.join(map(str, run['load_end']))}; "
+                f"exit {run['returncode']}; zsbr {run['zsbr_file']}"
+                + (f"; dropped {' '.join(run['dropped'])}" if run.get("dropped") else "")
+            )
     header = ["", *(c[0]["label"] for c in columns), *(f"{head['label']}/{b['label']}" for b in baselines)]
     table = [header]
     for figure in figures:
@@ -410,9 +488,19 @@ def order(revisions: Sequence[str], rounds: int = 1) -> list[str]:
     return [label for k in range(rounds) for label in (forward if k % 2 == 0 else forward[::-1])]
 
 
-def compare(script: str | Path, argv: Sequence[str], revisions: Sequence[str], figures: list[Figure], *,
-            rounds: int = 1, output: str | None = None, parse_stdout: Callable[[str], dict | None] | None = None,
-            name: str | None = None, repo: Path = ROOT, worktrees: Path | None = None) -> int:
+def compare(
+    script: str | Path,
+    argv: Sequence[str],
+    revisions: Sequence[str],
+    figures: list[Figure],
+    *,
+    rounds: int = 1,
+    output: str | None = None,
+    parse_stdout: Callable[[str], dict | None] | None = None,
+    name: str | None = None,
+    repo: Path = ROOT,
+    worktrees: Path | None = None,
+) -> int:
     """What a bench script does with --baseline: HEAD, then each revision (`order`), then the table.
     Writes every record to <repo>/bench/out/<name>_baseline.json. Exit code 2 if a revision cannot
     be run (checked before any run), 1 if a run failed."""
@@ -430,8 +518,11 @@ def compare(script: str | Path, argv: Sequence[str], revisions: Sequence[str], f
     columns: dict[str, list[dict]] = {label: [] for label in ("HEAD", *revisions)}
     for i, label in enumerate(order(revisions, rounds)):
         common = dict(repo=repo, output=output, parse_stdout=parse_stdout)
-        record = (run_head(script, argv, **common) if label == "HEAD"
-                  else run_baseline(label, str(script), argv, worktrees=worktrees, **common))
+        record = (
+            run_head(script, argv, **common)
+            if label == "HEAD"
+            else run_baseline(label, str(script), argv, worktrees=worktrees, **common)
+        )
         record["position"] = i + 1
         columns[label].append(record)
     print()

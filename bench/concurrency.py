@@ -41,24 +41,38 @@ from zsbr.storage.warehouse import Warehouse  # noqa: E402
 RATE = re.compile(r"computed in ([\d.]+) s \(([\d.]+) frames/s\)")
 OUT = ROOT / "bench" / "out"
 # a run's line as printed below (revisions before the JSON file are read back from their stdout)
-RUN_LINE = re.compile(r"^  (alone|with reader)\s+([\d.]+) frames/s \(([\d.]+) s\)"
-                      r"(?:, (\d+) reads, wait median ([\d.]+) s, max ([\d.]+) s)?$", re.M)
+RUN_LINE = re.compile(
+    r"^  (alone|with reader)\s+([\d.]+) frames/s \(([\d.]+) s\)"
+    r"(?:, (\d+) reads, wait median ([\d.]+) s, max ([\d.]+) s)?$",
+    re.M,
+)
 
 
 def summarize(runs: list[dict]) -> dict:
     alone = [r["rate"] for r in runs if not r["reader"]]
     beside = [r["rate"] for r in runs if r["reader"]]
-    return {"runs": runs, "alone_frames_per_s": statistics.mean(alone),
-            "with_reader_frames_per_s": statistics.mean(beside),
-            "with_reader_over_alone": statistics.mean(beside) / statistics.mean(alone),
-            "longest_read_seconds": max(r["max_wait"] for r in runs)}
+    return {
+        "runs": runs,
+        "alone_frames_per_s": statistics.mean(alone),
+        "with_reader_frames_per_s": statistics.mean(beside),
+        "with_reader_over_alone": statistics.mean(beside) / statistics.mean(alone),
+        "longest_read_seconds": max(r["max_wait"] for r in runs),
+    }
 
 
 def parse_stdout(text: str) -> dict | None:
     """The report of a revision that only printed it."""
-    runs = [{"reader": m[1] == "with reader", "rate": float(m[2]), "seconds": float(m[3]),
-             "reads": int(m[4] or 0), "median_wait": float(m[5] or 0), "max_wait": float(m[6] or 0)}
-            for m in RUN_LINE.finditer(text)]
+    runs = [
+        {
+            "reader": m[1] == "with reader",
+            "rate": float(m[2]),
+            "seconds": float(m[3]),
+            "reads": int(m[4] or 0),
+            "median_wait": float(m[5] or 0),
+            "max_wait": float(m[6] or 0),
+        }
+        for m in RUN_LINE.finditer(text)
+    ]
     if not any(r["reader"] for r in runs) or all(r["reader"] for r in runs):
         return None
     return summarize(runs)
@@ -83,8 +97,21 @@ def embed_once(template: Path, work: Path, models: dict, dtype: str, batch: int,
     shutil.copytree(template, work)
     warehouse = Warehouse(work)
     command = zsbr_command(
-        "embed", "--warehouse", str(work), "--dataset", "bench", "--frames", "all", "--batch-size", str(batch),
-        "--detector", models["owlvit"], "--clip", models["clip"], "--dtype", dtype,
+        "embed",
+        "--warehouse",
+        str(work),
+        "--dataset",
+        "bench",
+        "--frames",
+        "all",
+        "--batch-size",
+        str(batch),
+        "--detector",
+        models["owlvit"],
+        "--clip",
+        models["clip"],
+        "--dtype",
+        dtype,
     )
     poller = Poller(warehouse, "SELECT count(*) FROM boxes", work.parent, interval=1.0) if reader else None
     if poller:
@@ -98,8 +125,15 @@ def embed_once(template: Path, work: Path, models: dict, dtype: str, batch: int,
         raise SystemExit(result.stderr[-3000:])
     seconds, rate = map(float, RATE.search(result.stdout).groups())
     waits = [r["seconds"] for r in poller.readings] if poller else []
-    return {"reader": reader, "rate": rate, "seconds": seconds, "wall": wall, "reads": len(waits),
-            "max_wait": max(waits, default=0.0), "median_wait": statistics.median(waits) if waits else 0.0}
+    return {
+        "reader": reader,
+        "rate": rate,
+        "seconds": seconds,
+        "wall": wall,
+        "reads": len(waits),
+        "max_wait": max(waits, default=0.0),
+        "median_wait": statistics.median(waits) if waits else 0.0,
+    }
 
 
 @entry_point("bench/concurrency")
@@ -112,9 +146,15 @@ def main(argv: list[str] | None = None) -> int:
     add_baseline_argument(parser)
     args = parser.parse_args(argv)
     if args.baseline:
-        return compare(__file__, sys.argv[1:] if argv is None else argv, args.baseline, FIGURES,
-                       rounds=args.baseline_rounds, output=f"bench/out/concurrency_{args.models}.json",
-                       parse_stdout=parse_stdout)
+        return compare(
+            __file__,
+            sys.argv[1:] if argv is None else argv,
+            args.baseline,
+            FIGURES,
+            rounds=args.baseline_rounds,
+            output=f"bench/out/concurrency_{args.models}.json",
+            parse_stdout=parse_stdout,
+        )
     load_before = os.getloadavg()
     dtype = "bf16" if args.models == "default" and cpu_has_bf16() else "fp32"
     with tempfile.TemporaryDirectory() as tmp:
@@ -124,18 +164,36 @@ def main(argv: list[str] | None = None) -> int:
         path = write_robomimic_hdf5(tmp / "bench.hdf5", lengths=[10] * (args.frames // 10), image_size=84)
         template = tmp / "template"
         ingest_source(Warehouse(template), IngestConfig("robomimic", str(path), "bench"), progress=False)
-        runs = [embed_once(template, tmp / "work", models, dtype, args.batch_size, reader=bool(i % 2))
-                for i in range(2 * args.repeats)]
-    print(f"embed of {args.frames} frames ({args.models} random models, {dtype}, batch {args.batch_size}), "
-          f"{args.repeats} pair(s) of runs, alternating:")
+        runs = [
+            embed_once(template, tmp / "work", models, dtype, args.batch_size, reader=bool(i % 2))
+            for i in range(2 * args.repeats)
+        ]
+    print(
+        f"embed of {args.frames} frames ({args.models} random models, {dtype}, batch {args.batch_size}), "
+        f"{args.repeats} pair(s) of runs, alternating:"
+    )
     for r in runs:
-        extra = f", {r['reads']} reads, wait median {r['median_wait']:.3f} s, max {r['max_wait']:.3f} s" if r["reader"] else ""
-        print(f"  {'with reader' if r['reader'] else 'alone      '}  {r['rate']:7.2f} frames/s ({r['seconds']:.1f} s){extra}")
+        extra = (
+            f", {r['reads']} reads, wait median {r['median_wait']:.3f} s, max {r['max_wait']:.3f} s"
+            if r["reader"]
+            else ""
+        )
+        print(
+            f"  {'with reader' if r['reader'] else 'alone      '}  {r['rate']:7.2f} frames/s ({r['seconds']:.1f} s){extra}"
+        )
     report = summarize(runs)
-    print(f"with a reader every second: {report['with_reader_over_alone']:.3f} x the throughput alone (goal >= 0.95); "
-          f"longest read {report['longest_read_seconds']:.3f} s")
-    report.update(models=args.models, frames=args.frames, dtype=dtype, batch_size=args.batch_size,
-                  load_average_before=load_before, load_average_after=os.getloadavg())
+    print(
+        f"with a reader every second: {report['with_reader_over_alone']:.3f} x the throughput alone (goal >= 0.95); "
+        f"longest read {report['longest_read_seconds']:.3f} s"
+    )
+    report.update(
+        models=args.models,
+        frames=args.frames,
+        dtype=dtype,
+        batch_size=args.batch_size,
+        load_average_before=load_before,
+        load_average_after=os.getloadavg(),
+    )
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / f"concurrency_{args.models}.json"
     path.write_text(json.dumps(report, indent=2) + "\n")

@@ -111,16 +111,23 @@ class Revision:
         self.env = {**os.environ, "PYTHONPATH": str(root), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
         self.env.pop("ZSBR_WAREHOUSE", None)
         self.log = work / "logs" / f"{label}.log"
-        probe = subprocess.run([self.python, "-c", "import zsbr; print(zsbr.__file__)"], cwd=work, env=self.env,
-                               capture_output=True, text=True, check=True).stdout.strip()
+        probe = subprocess.run(
+            [self.python, "-c", "import zsbr; print(zsbr.__file__)"],
+            cwd=work,
+            env=self.env,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
         if Path(probe).resolve().parent.parent != root.resolve():
             raise SystemExit(f"{label}: imports {probe}, not the zsbr of {root}")
         self.zsbr_file = probe
 
     def zsbr(self, args: list[str], check: bool = True) -> subprocess.CompletedProcess:
         started = time.perf_counter()
-        result = subprocess.run([self.python, "-m", "zsbr.cli", *args], cwd=self.work, env=self.env,
-                                capture_output=True, text=True)
+        result = subprocess.run(
+            [self.python, "-m", "zsbr.cli", *args], cwd=self.work, env=self.env, capture_output=True, text=True
+        )
         seconds = time.perf_counter() - started
         with open(self.log, "a") as log:
             log.write(f"\n$ zsbr {' '.join(args)}\n# exit {result.returncode} in {seconds:.1f} s\n")
@@ -139,9 +146,21 @@ class Revision:
         if not first.returncode:
             return False
         if NEEDS_CROPS not in first.stderr:
-            raise CommandFailed(f"[{self.label}] zsbr {' '.join(args)} exited {first.returncode}:\n{first.stderr[-2000:]}")
-        self.zsbr(["embed", "--fill-missing-crops", "--task", task.name, "--dataset", task.dataset,
-                   "--warehouse", str(warehouse)])
+            raise CommandFailed(
+                f"[{self.label}] zsbr {' '.join(args)} exited {first.returncode}:\n{first.stderr[-2000:]}"
+            )
+        self.zsbr(
+            [
+                "embed",
+                "--fill-missing-crops",
+                "--task",
+                task.name,
+                "--dataset",
+                task.dataset,
+                "--warehouse",
+                str(warehouse),
+            ]
+        )
         self.zsbr(args)
         return True
 
@@ -152,8 +171,15 @@ def plans(models: dict[str, Path], demo_data: Path, wanted: set[str]) -> list[Da
     v2 = ["--detector", owlv2, "--clip", clip]
 
     def user(name, dataset, rule, detect, success, failure, models_args, *options):
-        add = [*(a for d in detect for a in ("--detect", d)), "--success", success, "--failure", failure,
-               *models_args, *options]
+        add = [
+            *(a for d in detect for a in ("--detect", d)),
+            "--success",
+            success,
+            "--failure",
+            failure,
+            *models_args,
+            *options,
+        ]
         return TaskPlan(name, dataset, rule, add)
 
     out = []
@@ -164,10 +190,30 @@ def plans(models: dict[str, Path], demo_data: Path, wanted: set[str]) -> list[Da
         # a catalog task names the hub models: retrieve with the tiny ones its dataset was embedded with
         tasks = [TaskPlan(t, t, "catalog, last", None, vit) for t in DEMO_TASKS]
         tasks += [
-            user("demo_crop_whole", "can_pick", "last, crop whole", ["red can"], "a can in the bin",
-                 "a can on the table", vit, "--crop", "whole"),
-            user("demo_v2_whole_image", "can_pick", "owlv2 t=0.99999, whole_image", ["red can"], "an empty plate",
-                 "bin", v2, "--threshold", "0.99999", "--no-detection-rule", "whole_image"),
+            user(
+                "demo_crop_whole",
+                "can_pick",
+                "last, crop whole",
+                ["red can"],
+                "a can in the bin",
+                "a can on the table",
+                vit,
+                "--crop",
+                "whole",
+            ),
+            user(
+                "demo_v2_whole_image",
+                "can_pick",
+                "owlv2 t=0.99999, whole_image",
+                ["red can"],
+                "an empty plate",
+                "bin",
+                v2,
+                "--threshold",
+                "0.99999",
+                "--no-detection-rule",
+                "whole_image",
+            ),
         ]
         out.append(DatasetPlan("demo", commands, tasks))
     if "bridge" in wanted:
@@ -179,16 +225,68 @@ def plans(models: dict[str, Path], demo_data: Path, wanted: set[str]) -> list[Da
         ]
         tasks = [
             user("bridge_last", "bridge", "last", ["carrot"], "a carrot on a plate", "yellow bottle", vit, *cam),
-            user("bridge_max", "bridge", "max (frames all)", ["pot"], "pot", "the nut on the peg", vit, *cam,
-                 "--frame-rule", "max"),
-            user("bridge_mean3", "bridge", "mean_last:3, 2 detect prompts", ["carrot", "a carrot on a plate"],
-                 "peg", "drawer", vit, *cam, "--frame-rule", "mean_last:3"),
-            user("bridge_crop_whole", "bridge", "last, crop whole", ["cup"], "a cup in the sink", "an empty plate",
-                 vit, *cam, "--crop", "whole"),
-            user("bridge_v2_failure", "bridge", "owlv2 t=0.9, failure", ["carrot"], "an empty plate", "bin", v2,
-                 *cam, "--threshold", "0.9"),
-            user("bridge_v2_whole_image", "bridge", "owlv2 t=0.9, whole_image", ["carrot"], "an empty plate",
-                 "bin", v2, *cam, "--threshold", "0.9", "--no-detection-rule", "whole_image"),
+            user(
+                "bridge_max",
+                "bridge",
+                "max (frames all)",
+                ["pot"],
+                "pot",
+                "the nut on the peg",
+                vit,
+                *cam,
+                "--frame-rule",
+                "max",
+            ),
+            user(
+                "bridge_mean3",
+                "bridge",
+                "mean_last:3, 2 detect prompts",
+                ["carrot", "a carrot on a plate"],
+                "peg",
+                "drawer",
+                vit,
+                *cam,
+                "--frame-rule",
+                "mean_last:3",
+            ),
+            user(
+                "bridge_crop_whole",
+                "bridge",
+                "last, crop whole",
+                ["cup"],
+                "a cup in the sink",
+                "an empty plate",
+                vit,
+                *cam,
+                "--crop",
+                "whole",
+            ),
+            user(
+                "bridge_v2_failure",
+                "bridge",
+                "owlv2 t=0.9, failure",
+                ["carrot"],
+                "an empty plate",
+                "bin",
+                v2,
+                *cam,
+                "--threshold",
+                "0.9",
+            ),
+            user(
+                "bridge_v2_whole_image",
+                "bridge",
+                "owlv2 t=0.9, whole_image",
+                ["carrot"],
+                "an empty plate",
+                "bin",
+                v2,
+                *cam,
+                "--threshold",
+                "0.9",
+                "--no-detection-rule",
+                "whole_image",
+            ),
         ]
         missing = None if (BRIDGE / "dataset_info.json").is_file() else f"{BRIDGE} is absent"
         out.append(DatasetPlan("bridge", commands, tasks, missing))
@@ -200,12 +298,35 @@ def plans(models: dict[str, Path], demo_data: Path, wanted: set[str]) -> list[Da
         ]
         tasks = [
             user("g1_last", "g1", "last", ["yellow bottle"], "a bottle in a hand", "a bottle on the table", vit),
-            user("g1_mean3", "g1", "mean_last:3 (stride:120)", ["yellow bottle"], "peg", "drawer", vit,
-                 "--frame-rule", "mean_last:3"),
-            user("g1_max", "g1", "max (stride:120)", ["bottle"], "pot", "the nut on the peg", vit,
-                 "--frame-rule", "max"),
-            user("g1_v2_whole_image", "g1", "owlv2 t=0.9, whole_image, max", ["yellow bottle"], "an empty plate",
-                 "bin", v2, "--threshold", "0.9", "--no-detection-rule", "whole_image", "--frame-rule", "max"),
+            user(
+                "g1_mean3",
+                "g1",
+                "mean_last:3 (stride:120)",
+                ["yellow bottle"],
+                "peg",
+                "drawer",
+                vit,
+                "--frame-rule",
+                "mean_last:3",
+            ),
+            user(
+                "g1_max", "g1", "max (stride:120)", ["bottle"], "pot", "the nut on the peg", vit, "--frame-rule", "max"
+            ),
+            user(
+                "g1_v2_whole_image",
+                "g1",
+                "owlv2 t=0.9, whole_image, max",
+                ["yellow bottle"],
+                "an empty plate",
+                "bin",
+                v2,
+                "--threshold",
+                "0.9",
+                "--no-detection-rule",
+                "whole_image",
+                "--frame-rule",
+                "max",
+            ),
         ]
         missing = None if (G1 / "meta" / "info.json").is_file() else f"{G1} is absent"
         out.append(DatasetPlan("g1", commands, tasks, missing))
@@ -247,9 +368,14 @@ def compare_task(base: dict, other: dict, task: TaskPlan, tolerance: float) -> d
             differences.append(f"{key[2]}: " + "; ".join(bad))
         else:
             equal += 1
-    return {"episodes": len(set(base) | set(other)), "equal": equal, "max_margin_diff": worst,
-            "differences": differences, "detected": sum(bool(r["detected"]) for r in base.values()),
-            "retrieved": sum(bool(r["retrieved"]) for r in base.values())}
+    return {
+        "episodes": len(set(base) | set(other)),
+        "equal": equal,
+        "max_margin_diff": worst,
+        "differences": differences,
+        "detected": sum(bool(r["detected"]) for r in base.values()),
+        "retrieved": sum(bool(r["retrieved"]) for r in base.values()),
+    }
 
 
 def run_plan(plan: DatasetPlan, baseline: Revision, head: Revision, work: Path, tolerance: float) -> list[dict]:
@@ -273,34 +399,65 @@ def run_plan(plan: DatasetPlan, baseline: Revision, head: Revision, work: Path, 
     for task in plan.tasks:
         vs_head = compare_task(rows["baseline"], rows["head"], task, tolerance)
         vs_migrated = compare_task(rows["baseline"], rows["migrated"], task, tolerance)
-        results.append({
-            "dataset": plan.label, "task": task.name, "on": task.dataset, "rule": task.rule,
-            "episodes": vs_head["episodes"], "detected": vs_head["detected"], "retrieved": vs_head["retrieved"],
-            "head_equal": vs_head["equal"], "head_max_margin_diff": vs_head["max_margin_diff"],
-            "head_differences": vs_head["differences"],
-            "migrated_episodes": vs_migrated["episodes"], "migrated_equal": vs_migrated["equal"],
-            "migrated_max_margin_diff": vs_migrated["max_margin_diff"],
-            "migrated_differences": vs_migrated["differences"],
-            "filled_crops": {label: filled[(label, task.name)] for label in warehouses},
-        })
+        results.append(
+            {
+                "dataset": plan.label,
+                "task": task.name,
+                "on": task.dataset,
+                "rule": task.rule,
+                "episodes": vs_head["episodes"],
+                "detected": vs_head["detected"],
+                "retrieved": vs_head["retrieved"],
+                "head_equal": vs_head["equal"],
+                "head_max_margin_diff": vs_head["max_margin_diff"],
+                "head_differences": vs_head["differences"],
+                "migrated_episodes": vs_migrated["episodes"],
+                "migrated_equal": vs_migrated["equal"],
+                "migrated_max_margin_diff": vs_migrated["max_margin_diff"],
+                "migrated_differences": vs_migrated["differences"],
+                "filled_crops": {label: filled[(label, task.name)] for label in warehouses},
+            }
+        )
     return results
 
 
 def table(results: list[dict]) -> str:
-    header = ("dataset", "task", "rule", "episodes", "detected", "retrieved", "head equal", "head max|dm|",
-              "migrated equal", "migr. max|dm|", "filled")
+    header = (
+        "dataset",
+        "task",
+        "rule",
+        "episodes",
+        "detected",
+        "retrieved",
+        "head equal",
+        "head max|dm|",
+        "migrated equal",
+        "migr. max|dm|",
+        "filled",
+    )
     lines = [header]
     for r in results:
         fills = "".join(label[0] for label, did in r["filled_crops"].items() if did) or "-"
-        lines.append((
-            r["dataset"] if r["dataset"] == r["on"] else f"{r['dataset']}/{r['on']}", r["task"], r["rule"],
-            str(r["episodes"]), str(r["detected"]), str(r["retrieved"]),
-            f"{r['head_equal']}/{r['episodes']}", f"{r['head_max_margin_diff']:.1e}",
-            f"{r['migrated_equal']}/{r['migrated_episodes']}", f"{r['migrated_max_margin_diff']:.1e}", fills,
-        ))
+        lines.append(
+            (
+                r["dataset"] if r["dataset"] == r["on"] else f"{r['dataset']}/{r['on']}",
+                r["task"],
+                r["rule"],
+                str(r["episodes"]),
+                str(r["detected"]),
+                str(r["retrieved"]),
+                f"{r['head_equal']}/{r['episodes']}",
+                f"{r['head_max_margin_diff']:.1e}",
+                f"{r['migrated_equal']}/{r['migrated_episodes']}",
+                f"{r['migrated_max_margin_diff']:.1e}",
+                fills,
+            )
+        )
     widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
-    text = ["  ".join(cell.ljust(w) if i < 3 else cell.rjust(w) for i, (cell, w) in enumerate(zip(line, widths)))
-            for line in lines]
+    text = [
+        "  ".join(cell.ljust(w) if i < 3 else cell.rjust(w) for i, (cell, w) in enumerate(zip(line, widths)))
+        for line in lines
+    ]
     return "\n".join([text[0], "-" * len(text[0]), *text[1:]])
 
 
@@ -308,8 +465,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", default="9b09bd4", help="the revision to compare with (default 9b09bd4)")
     parser.add_argument("--work", type=Path, default=ROOT / "bench" / "out" / "decisions_vs")
-    parser.add_argument("--demo-data", type=Path, default=None,
-                        help="generated demo files (default <work>/demo_data; generated when missing)")
+    parser.add_argument(
+        "--demo-data",
+        type=Path,
+        default=None,
+        help="generated demo files (default <work>/demo_data; generated when missing)",
+    )
     parser.add_argument("--episodes", type=int, default=4, help="demo episodes per task when generating")
     parser.add_argument("--datasets", default="demo,bridge,g1")
     parser.add_argument("--tolerance", type=float, default=1e-5, help="largest |margin difference| that is equal")
@@ -325,14 +486,17 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(stale)
     (work / "logs").mkdir()
     base_info = revision(args.baseline)
-    dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-                           capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(
+        ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+    ).stdout.strip()
     head_info = {**revision("HEAD"), "uncommitted_changes": bool(dirty)}
     baseline = Revision("baseline", worktree(args.baseline), work)
     head = Revision("head", ROOT, work)
     print(f"baseline {base_info['sha'][:10]} {base_info['subject'][:70]}\n  zsbr: {baseline.zsbr_file}")
-    print(f"head     {head_info['sha'][:10]} {head_info['subject'][:70]}"
-          f"{' + uncommitted changes (the working tree as it is)' if dirty else ''}\n  zsbr: {head.zsbr_file}")
+    print(
+        f"head     {head_info['sha'][:10]} {head_info['subject'][:70]}"
+        f"{' + uncommitted changes (the working tree as it is)' if dirty else ''}\n  zsbr: {head.zsbr_file}"
+    )
 
     models_dir = work / "models"
     if not (models_dir / "clip" / "config.json").is_file():
@@ -353,10 +517,12 @@ def main(argv: list[str] | None = None) -> int:
     except CommandFailed as exc:
         print(f"\ndecisions_vs: a command failed (logs in {work / 'logs'}):\n{exc}", file=sys.stderr)
         return 2
-    print(f"\nbaseline = {args.baseline} ({base_info['sha'][:10]}); head = {head_info['sha'][:10]}"
-          f"{' + uncommitted changes' if dirty else ''}; migrated = a copy of the baseline's warehouse after "
-          f"`zsbr migrate` and retrieve with head; |dm| = |margin difference| against the baseline "
-          f"(tolerance {args.tolerance:g}); filled: crops filled by b(aseline) / h(ead) / m(igrated)")
+    print(
+        f"\nbaseline = {args.baseline} ({base_info['sha'][:10]}); head = {head_info['sha'][:10]}"
+        f"{' + uncommitted changes' if dirty else ''}; migrated = a copy of the baseline's warehouse after "
+        f"`zsbr migrate` and retrieve with head; |dm| = |margin difference| against the baseline "
+        f"(tolerance {args.tolerance:g}); filled: crops filled by b(aseline) / h(ead) / m(igrated)"
+    )
     print(table(results))
     for line in skipped:
         print(line)
@@ -365,9 +531,19 @@ def main(argv: list[str] | None = None) -> int:
         for what in ("head", "migrated"):
             for line in r[f"{what}_differences"][:10]:
                 print(f"DIFFERENT {what} {r['task']} on {r['on']}: {line}")
-    (work / "decisions_vs.json").write_text(json.dumps(
-        {"baseline": base_info, "head": head_info, "tolerance": args.tolerance, "results": results,
-         "skipped": skipped}, indent=1, default=str))
+    (work / "decisions_vs.json").write_text(
+        json.dumps(
+            {
+                "baseline": base_info,
+                "head": head_info,
+                "tolerance": args.tolerance,
+                "results": results,
+                "skipped": skipped,
+            },
+            indent=1,
+            default=str,
+        )
+    )
     print(f"\n{len(results) - len(differing)} of {len(results)} tasks equal; rows in {work / 'decisions_vs.json'}")
     return 1 if differing else 0
 

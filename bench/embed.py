@@ -104,7 +104,9 @@ def naive_seconds(detector, clip, images) -> float:
     return time.perf_counter() - began
 
 
-def per_task_seconds(con, warehouse, detector, clip, dataset: str, detector_path: str, clip_path: str, dtype: str) -> dict:
+def per_task_seconds(
+    con, warehouse, detector, clip, dataset: str, detector_path: str, clip_path: str, dtype: str
+) -> dict:
     """A further task through zsbr: embed its prompts, fill the crops it lacks, retrieve in SQL."""
     from zsbr.retrieve.prompts import embed_task_prompts
     from zsbr.retrieve.retrieve import RetrieveConfig, retrieve
@@ -112,8 +114,13 @@ def per_task_seconds(con, warehouse, detector, clip, dataset: str, detector_path
 
     name = f"bench_{dtype}"
     task = Task(
-        name=name, detect_prompts=(TASK["detect"],), success_prompts=(TASK["success"],),
-        failure_prompts=(TASK["failure"],), detector=detector_path, clip=clip_path, threshold=0.0,
+        name=name,
+        detect_prompts=(TASK["detect"],),
+        success_prompts=(TASK["success"],),
+        failure_prompts=(TASK["failure"],),
+        detector=detector_path,
+        clip=clip_path,
+        threshold=0.0,
     )
     add_task(con, task, replace=True)
     began = time.perf_counter()
@@ -138,11 +145,15 @@ def cache_bytes(con, detector_key: str, clip_key: str) -> dict:
     """Per cache table, the bytes of its rows of these models: the DuckDB rows as Arrow, plus
     their vectors (held in the vector files since warehouse format 4, at the file's dtype)."""
     payload = {}
-    for table, key, value in (("boxes", "detector_key", detector_key), ("crops", "clip_key", clip_key),
-                              ("frame_embeds", "clip_key", clip_key)):
+    for table, key, value in (
+        ("boxes", "detector_key", detector_key),
+        ("crops", "clip_key", clip_key),
+        ("frame_embeds", "clip_key", clip_key),
+    ):
         rows = con.sql(f"SELECT * FROM {table} WHERE {key} = $k", params={"k": value}).to_arrow_table()
-        stored = con.execute("SELECT dim, dtype FROM vector_files WHERE table_name = ? AND model_key = ?",
-                             [table, value]).fetchall()
+        stored = con.execute(
+            "SELECT dim, dtype FROM vector_files WHERE table_name = ? AND model_key = ?", [table, value]
+        ).fetchall()
         vector_bytes = rows.num_rows * vectors.row_bytes(stored[0][1], stored[0][0]) if stored else 0
         payload[table] = rows.nbytes + vector_bytes
     return payload
@@ -208,10 +219,17 @@ def report(results: list[dict]) -> str:
         ("naive path, one task (s)", lambda r: f"{r['naive_task_seconds']:.1f}"),
         ("embed / naive one task (goal <= 2)", lambda r: f"{r['embed_over_naive_task']:.2f}"),
         ("zsbr, each further task (s)", lambda r: f"{r['zsbr_further_task']['seconds']:.2f}"),
-        ("  of which text encoders + missing crops (s, crops)",
-         lambda r: f"{r['zsbr_further_task']['prompts_and_fill_seconds']:.2f}, {r['zsbr_further_task']['crops_filled']}"),
+        (
+            "  of which text encoders + missing crops (s, crops)",
+            lambda r: (
+                f"{r['zsbr_further_task']['prompts_and_fill_seconds']:.2f}, {r['zsbr_further_task']['crops_filled']}"
+            ),
+        ),
         ("cache payload per frame (KB)", lambda r: f"{r['cache_payload_bytes_per_frame_total'] / 1024:.1f}"),
-        ("DuckDB file growth per frame (KB, block-granular)", lambda r: f"{r['duckdb_growth_bytes_per_frame'] / 1024:.1f}"),
+        (
+            "DuckDB file growth per frame (KB, block-granular)",
+            lambda r: f"{r['duckdb_growth_bytes_per_frame'] / 1024:.1f}",
+        ),
         ("DuckDB + vector files growth per frame (KB)", lambda r: f"{r['storage_growth_bytes_per_frame'] / 1024:.1f}"),
     ]
     header = [("", lambda r: r["dtype"]), ("frames", lambda r: r["frames"])]
@@ -220,12 +238,14 @@ def report(results: list[dict]) -> str:
 
 def figures(dtypes: list[str]) -> list:
     """The figures --baseline compares, per dtype (bench/baseline.py)."""
+
     def of(dtype, key, *more):
         def get(out):
             value = next(r for r in out["results"] if r["dtype"] == dtype)[key]
             for k in more:
                 value = value[k]
             return value
+
         return get
 
     rows = []
@@ -240,9 +260,13 @@ def figures(dtypes: list[str]) -> list:
             (f"{d} cache payload per frame (B)", of(d, "cache_payload_bytes_per_frame_total"), "{:.0f}"),
             (f"{d} DuckDB growth per frame (B)", of(d, "duckdb_growth_bytes_per_frame"), "{:.0f}"),
             # Before warehouse format 4 the vectors were in the DuckDB file: its growth was the storage's.
-            (f"{d} storage growth per frame (B)", lambda out, d=d: (lambda r: r.get(
-                "storage_growth_bytes_per_frame", r["duckdb_growth_bytes_per_frame"]))(
-                next(r for r in out["results"] if r["dtype"] == d)), "{:.0f}"),
+            (
+                f"{d} storage growth per frame (B)",
+                lambda out, d=d: (
+                    lambda r: r.get("storage_growth_bytes_per_frame", r["duckdb_growth_bytes_per_frame"])
+                )(next(r for r in out["results"] if r["dtype"] == d)),
+                "{:.0f}",
+            ),
         ]
     return rows
 
@@ -254,15 +278,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bf16-frames", type=int, default=None, help="bf16 on the first M frames only (default: all)")
     parser.add_argument("--dtypes", default="fp32,bf16")
     parser.add_argument("--detector", choices=("owlvit", "owlv2"), default="owlvit")
-    parser.add_argument("--size", choices=("base", "tiny"), default="base", help="tiny: a quick check of the bench itself")
+    parser.add_argument(
+        "--size", choices=("base", "tiny"), default="base", help="tiny: a quick check of the bench itself"
+    )
     parser.add_argument("--threads", type=int, default=os.cpu_count())
     parser.add_argument("--out", type=Path, default=OUT / "embed.json")
     add_baseline_argument(parser)
     args = parser.parse_args(argv)
     if args.baseline:
         output = "bench/out/embed.json" if args.out == OUT / "embed.json" else str(args.out)
-        return compare(__file__, sys.argv[1:] if argv is None else argv, args.baseline, figures(args.dtypes.split(",")),
-                       rounds=args.baseline_rounds, output=output)
+        return compare(
+            __file__,
+            sys.argv[1:] if argv is None else argv,
+            args.baseline,
+            figures(args.dtypes.split(",")),
+            rounds=args.baseline_rounds,
+            output=output,
+        )
     torch.set_num_threads(args.threads)
     models_dir = OUT / "models" / args.size
     if not all((models_dir / f / "config.json").is_file() for f in (args.detector, "clip")):
@@ -280,14 +312,19 @@ def main(argv: list[str] | None = None) -> int:
             results.append(bench_dtype(warehouse, f"bench_{dtype}", detector_path, clip_path, dtype, n))
     meta = {
         "note": "speed only: default-size RANDOM-weight models; no score means anything",
-        "detector": args.detector, "size": args.size, "threads": args.threads,
+        "detector": args.detector,
+        "size": args.size,
+        "threads": args.threads,
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-        "load_average": os.getloadavg(), "torch": torch.__version__,
+        "load_average": os.getloadavg(),
+        "torch": torch.__version__,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
-    print(f"embed bench ({args.size} {args.detector} + clip, random weights: SPEED ONLY), "
-          f"{args.threads} threads, load average {meta['load_average'][0]:.1f}")
+    print(
+        f"embed bench ({args.size} {args.detector} + clip, random weights: SPEED ONLY), "
+        f"{args.threads} threads, load average {meta['load_average'][0]:.1f}"
+    )
     print(report(results))
     print(f"wrote {args.out}")
     return 0

@@ -36,8 +36,11 @@ from zsbr.storage.warehouse import Warehouse  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 # fp32 on a GPU differs from the CPU by TF32 convolutions and other kernels; bf16 by its 8-bit mantissa.
-TOLERANCE = {"fp32": {"max_abs": 5e-3, "min_cosine": 0.9999}, "bf16": {"max_abs": 0.1, "min_cosine": 0.98},
-             "fp16": {"max_abs": 2e-2, "min_cosine": 0.995}}
+TOLERANCE = {
+    "fp32": {"max_abs": 5e-3, "min_cosine": 0.9999},
+    "bf16": {"max_abs": 0.1, "min_cosine": 0.98},
+    "fp16": {"max_abs": 2e-2, "min_cosine": 0.995},
+}
 
 
 def warehouse_with(tmp: Path, name: str, source: Path) -> Warehouse:
@@ -69,7 +72,8 @@ def cache(warehouse: Warehouse, dtype: str) -> dict:
         ).fetchall()
         boxes = con.execute(
             "SELECT episode_id, rank, patch_index, class_embed FROM boxes WHERE detector_key LIKE $d "
-            "ORDER BY episode_id, rank", {"d": f"%:{dtype}"},
+            "ORDER BY episode_id, rank",
+            {"d": f"%:{dtype}"},
         ).fetchall()
     per_frame: dict = {}
     for episode, rank, patch, embed in boxes:
@@ -82,20 +86,35 @@ def compare(cpu: dict, gpu: dict, dtype: str) -> dict:
     a = np.stack([cpu["frames"][e] for e in episodes])
     b = np.stack([gpu["frames"][e] for e in episodes])
     cosine = (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
-    top1 = np.mean([
-        min(cpu["boxes"][e], key=lambda p: cpu["boxes"][e][p][0]) == min(gpu["boxes"][e], key=lambda p: gpu["boxes"][e][p][0])
+    top1 = np.mean(
+        [
+            min(cpu["boxes"][e], key=lambda p: cpu["boxes"][e][p][0])
+            == min(gpu["boxes"][e], key=lambda p: gpu["boxes"][e][p][0])
+            for e in episodes
+        ]
+    )
+    shared = [
+        (cpu["boxes"][e][p][1], gpu["boxes"][e][p][1])
         for e in episodes
-    ])
-    shared = [(cpu["boxes"][e][p][1], gpu["boxes"][e][p][1]) for e in episodes for p in cpu["boxes"][e] if p in gpu["boxes"][e]]
+        for p in cpu["boxes"][e]
+        if p in gpu["boxes"][e]
+    ]
     class_diff = max(float(np.abs(x - y).max()) for x, y in shared)
     limits = TOLERANCE[dtype]
     result = {
-        "dtype": dtype, "frames": len(episodes), "frame_embed_max_abs": float(np.abs(a - b).max()),
-        "frame_embed_min_cosine": float(cosine.min()), "best_patch_agreement": float(top1),
-        "class_embed_max_abs_shared_patches": class_diff, "tolerance": limits,
+        "dtype": dtype,
+        "frames": len(episodes),
+        "frame_embed_max_abs": float(np.abs(a - b).max()),
+        "frame_embed_min_cosine": float(cosine.min()),
+        "best_patch_agreement": float(top1),
+        "class_embed_max_abs_shared_patches": class_diff,
+        "tolerance": limits,
     }
-    result["ok"] = bool(result["frame_embed_max_abs"] <= limits["max_abs"] and result["frame_embed_min_cosine"] >= limits["min_cosine"]
-                        and class_diff <= limits["max_abs"] * 4)
+    result["ok"] = bool(
+        result["frame_embed_max_abs"] <= limits["max_abs"]
+        and result["frame_embed_min_cosine"] >= limits["min_cosine"]
+        and class_diff <= limits["max_abs"] * 4
+    )
     return result
 
 
@@ -115,30 +134,47 @@ def main(argv: list[str] | None = None) -> int:
     if not all((models_dir / f / "config.json").is_file() for f in ("owlvit", "clip")):
         write_random_models(models_dir, "base", ("owlvit", "clip"))
     models = {f: str(models_dir / f) for f in ("owlvit", "clip")}
-    report = {"gpu": torch.cuda.get_device_name(0), "gpus": gpus, "torch": torch.__version__, "throughput": [], "rows": []}
+    report = {
+        "gpu": torch.cuda.get_device_name(0),
+        "gpus": gpus,
+        "torch": torch.__version__,
+        "throughput": [],
+        "rows": [],
+    }
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         big = write_robomimic_hdf5(tmp / "big.hdf5", lengths=[2] * args.frames, image_size=84)
         summary, load = embed(warehouse_with(tmp, "local", big), models, device="cuda")
-        report["throughput"].append({
-            "engine": "local", "dtype": summary.dtype, "frames": summary.count_planned, "seconds": summary.seconds,
-            "frames_per_s_per_gpu": summary.count_planned / (summary.seconds - load), "load_seconds": load,
-        })
+        report["throughput"].append(
+            {
+                "engine": "local",
+                "dtype": summary.dtype,
+                "frames": summary.count_planned,
+                "seconds": summary.seconds,
+                "frames_per_s_per_gpu": summary.count_planned / (summary.seconds - load),
+                "load_seconds": load,
+            }
+        )
         try:
             import ray  # noqa: F401
         except ImportError:
             print("gpu_check: ray not installed: the Ray engine is not measured")
         else:
-            summary, _ = embed(warehouse_with(tmp, "ray", big), models, device="cuda", engine="ray", workers=gpus,
-                               gpus_per_worker=1.0)
+            summary, _ = embed(
+                warehouse_with(tmp, "ray", big), models, device="cuda", engine="ray", workers=gpus, gpus_per_worker=1.0
+            )
             ray_report = summary.engine_report
             steady = ray_report.seconds - ray_report.seconds_first_batch
-            report["throughput"].append({
-                "engine": f"ray, {gpus} actors x 1 GPU", "dtype": summary.dtype, "frames": summary.count_planned,
-                "seconds": summary.seconds,
-                "frames_per_s_per_gpu": (summary.count_planned - ray_report.count_first_frames) / steady / gpus,
-                "report": summary.engine_lines,
-            })
+            report["throughput"].append(
+                {
+                    "engine": f"ray, {gpus} actors x 1 GPU",
+                    "dtype": summary.dtype,
+                    "frames": summary.count_planned,
+                    "seconds": summary.seconds,
+                    "frames_per_s_per_gpu": (summary.count_planned - ray_report.count_first_frames) / steady / gpus,
+                    "report": summary.engine_lines,
+                }
+            )
         small = write_robomimic_hdf5(tmp / "small.hdf5", lengths=[2] * args.check_frames, image_size=84)
         cpu = warehouse_with(tmp, "cpu", small)
         embed(cpu, models, device="cpu", dtype="fp32")
@@ -151,11 +187,15 @@ def main(argv: list[str] | None = None) -> int:
     args.out.write_text(json.dumps(report, indent=2))
     print(f"gpu_check on {gpus} x {report['gpu']} (random weights: SPEED ONLY)")
     for t in report["throughput"]:
-        print(f"  {t['engine']:<28} {t['dtype']:<40} {t['frames_per_s_per_gpu']:8.1f} frames/s per GPU ({t['frames']} frames)")
+        print(
+            f"  {t['engine']:<28} {t['dtype']:<40} {t['frames_per_s_per_gpu']:8.1f} frames/s per GPU ({t['frames']} frames)"
+        )
     for r in report["rows"]:
-        print(f"  rows {r['dtype']} vs CPU fp32: {'OK' if r['ok'] else 'DIFFER'}: frame embeds max abs "
-              f"{r['frame_embed_max_abs']:.2e}, min cosine {r['frame_embed_min_cosine']:.5f}; best patch agrees on "
-              f"{r['best_patch_agreement']:.0%} of frames; class embeds max abs {r['class_embed_max_abs_shared_patches']:.2e}")
+        print(
+            f"  rows {r['dtype']} vs CPU fp32: {'OK' if r['ok'] else 'DIFFER'}: frame embeds max abs "
+            f"{r['frame_embed_max_abs']:.2e}, min cosine {r['frame_embed_min_cosine']:.5f}; best patch agrees on "
+            f"{r['best_patch_agreement']:.0%} of frames; class embeds max abs {r['class_embed_max_abs_shared_patches']:.2e}"
+        )
     print(f"wrote {args.out}")
     return 0 if all(r["ok"] for r in report["rows"]) else 1
 

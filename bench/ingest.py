@@ -79,7 +79,12 @@ def generate(path: Path, size_gb: float) -> None:
             demo["rewards"] = np.r_[np.zeros(n - 1), float(i % 2)]
             demo["dones"] = np.r_[np.zeros(n - 1, np.int64), 1]
             for group in ("obs", "next_obs"):
-                for key, dim in (("robot0_eef_pos", 3), ("robot0_eef_quat", 4), ("robot0_gripper_qpos", 2), ("object", 14)):
+                for key, dim in (
+                    ("robot0_eef_pos", 3),
+                    ("robot0_eef_quat", 4),
+                    ("robot0_gripper_qpos", 2),
+                    ("object", 14),
+                ):
                     demo[f"{group}/{key}"] = rng.normal(size=(n, dim))
                 for camera in ("agentview", "robot0_eye_in_hand"):
                     demo[f"{group}/{camera}_image"] = synthetic_frames(rng, n)
@@ -110,7 +115,12 @@ def phase_ingest(path: str, warehouse: str) -> dict:
     summary = ingest_source(Warehouse(warehouse), IngestConfig("robomimic", path, "bench"), progress=False)
     seconds = time.perf_counter() - started
     written = sum(p.stat().st_size for p in Path(warehouse).rglob("*.parquet"))
-    return {"seconds": seconds, "steps": summary.counts["steps"], "frames": summary.counts["frames"], "parquet_bytes": written}
+    return {
+        "seconds": seconds,
+        "steps": summary.counts["steps"],
+        "frames": summary.counts["frames"],
+        "parquet_bytes": written,
+    }
 
 
 def lerobot_frame(index: int, camera: int = 0) -> np.ndarray:
@@ -128,8 +138,9 @@ def generate_lerobot(root: Path, episodes: int, steps: int) -> None:
 
     tmp = root.with_suffix(".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    write_lerobot_v3(tmp, lengths=[steps] * episodes, cameras=("front",), episodes_per_file=15, fps=30,
-                     frame=lerobot_frame)
+    write_lerobot_v3(
+        tmp, lengths=[steps] * episodes, cameras=("front",), episodes_per_file=15, fps=30, frame=lerobot_frame
+    )
     tmp.rename(root)
 
 
@@ -184,8 +195,11 @@ def main_lerobot(args) -> None:
     if not root.exists():
         print(f"generating {root} (AV1 encoding, ~{args.episodes * args.steps / 50:.0f} s) ...", flush=True)
         generate_lerobot(root, args.episodes, args.steps)
-    subprocess.run(["cat", *map(str, root.rglob("*.mp4")), *map(str, root.rglob("*.parquet"))],
-                   stdout=subprocess.DEVNULL, check=True)  # warm the page cache for both
+    subprocess.run(
+        ["cat", *map(str, root.rglob("*.mp4")), *map(str, root.rglob("*.parquet"))],
+        stdout=subprocess.DEVNULL,
+        check=True,
+    )  # warm the page cache for both
     warehouse = OUT / "ingest_warehouse"
     report = {"dataset": f"{args.episodes} episodes x {args.steps} steps, 640x480 AV1 30 fps", "load_at_start": _load()}
     for rule in LEROBOT_RULES:
@@ -217,8 +231,11 @@ def main_lerobot(args) -> None:
 
 
 def _rates(run: dict) -> dict:
-    return {"seconds": round(run["seconds"], 2), "episodes_per_s": round(run["episodes"] / run["seconds"], 1),
-            "frames_per_s": round(run["frames"] / run["seconds"], 1)}
+    return {
+        "seconds": round(run["seconds"], 2),
+        "episodes_per_s": round(run["episodes"] / run["seconds"], 1),
+        "frames_per_s": round(run["frames"] / run["seconds"], 1),
+    }
 
 
 def _load() -> str:
@@ -237,12 +254,20 @@ def run_phase(*args: str) -> dict:
 def figures(fmt: str) -> list:
     """The figures --baseline compares (bench/baseline.py)."""
     if fmt == "lerobot":
-        return [row for rule in LEROBOT_RULES for row in (
-            (f"{rule}: decode floor frames/s", lambda r, rule=rule: r[rule]["decode_floor"]["frames_per_s"], "{:.1f}"),
-            (f"{rule}: ingest frames/s", lambda r, rule=rule: r[rule]["ingest"]["frames_per_s"], "{:.1f}"),
-            (f"{rule}: ingest / floor time", lambda r, rule=rule: r[rule]["ingest_over_floor_time"], "{:.2f}"),
-            (f"{rule}: ingest peak RSS (MB)", lambda r, rule=rule: r[rule]["ingest"]["peak_rss_mb"], "{:.0f}"),
-        )]
+        return [
+            row
+            for rule in LEROBOT_RULES
+            for row in (
+                (
+                    f"{rule}: decode floor frames/s",
+                    lambda r, rule=rule: r[rule]["decode_floor"]["frames_per_s"],
+                    "{:.1f}",
+                ),
+                (f"{rule}: ingest frames/s", lambda r, rule=rule: r[rule]["ingest"]["frames_per_s"], "{:.1f}"),
+                (f"{rule}: ingest / floor time", lambda r, rule=rule: r[rule]["ingest_over_floor_time"], "{:.2f}"),
+                (f"{rule}: ingest peak RSS (MB)", lambda r, rule=rule: r[rule]["ingest"]["peak_rss_mb"], "{:.0f}"),
+            )
+        ]
     return [
         ("h5py read MB/s", lambda r: r["h5py_read"]["MB_per_s"], "{:.1f}"),
         ("ingest MB/s", lambda r: r["ingest"]["MB_per_s"], "{:.1f}"),
@@ -267,12 +292,22 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.baseline and not args.phase:
         output = "bench/out/ingest_lerobot.json" if args.format == "lerobot" else "bench/out/ingest.json"
-        return compare(__file__, sys.argv[1:] if argv is None else argv, args.baseline, figures(args.format),
-                       rounds=args.baseline_rounds, output=output)
+        return compare(
+            __file__,
+            sys.argv[1:] if argv is None else argv,
+            args.baseline,
+            figures(args.format),
+            rounds=args.baseline_rounds,
+            output=output,
+        )
     if args.phase:
         name, *rest = args.phase
-        phases = {"read": phase_read, "ingest": phase_ingest, "decode": phase_decode,
-                  "ingest_lerobot": phase_ingest_lerobot}
+        phases = {
+            "read": phase_read,
+            "ingest": phase_ingest,
+            "decode": phase_decode,
+            "ingest_lerobot": phase_ingest_lerobot,
+        }
         result = phases[name](*rest)
         result["maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         print(json.dumps(result))
@@ -302,18 +337,28 @@ def main(argv: list[str] | None = None) -> None:
         "arrays_read_gb": round(read["bytes"] / 1e9, 3),
         "steps": ingest["steps"],
         "frames": ingest["frames"],
-        "h5py_read": {"seconds": round(read["seconds"], 2), "MB_per_s": round(read_mbs, 1),
-                      "steps_per_s": round(read["steps"] / read["seconds"]), "peak_rss_mb": round(read["maxrss_mb"])},
-        "ingest": {"seconds": round(ingest["seconds"], 2), "MB_per_s": round(ingest_mbs, 1),
-                   "steps_per_s": round(ingest["steps"] / ingest["seconds"]), "peak_rss_mb": round(ingest["maxrss_mb"]),
-                   "parquet_gb": round(ingest["parquet_bytes"] / 1e9, 3)},
+        "h5py_read": {
+            "seconds": round(read["seconds"], 2),
+            "MB_per_s": round(read_mbs, 1),
+            "steps_per_s": round(read["steps"] / read["seconds"]),
+            "peak_rss_mb": round(read["maxrss_mb"]),
+        },
+        "ingest": {
+            "seconds": round(ingest["seconds"], 2),
+            "MB_per_s": round(ingest_mbs, 1),
+            "steps_per_s": round(ingest["steps"] / ingest["seconds"]),
+            "peak_rss_mb": round(ingest["maxrss_mb"]),
+            "parquet_gb": round(ingest["parquet_bytes"] / 1e9, 3),
+        },
         "ingest_over_read_rate": round(ingest_mbs / read_mbs, 3),
     }
     print(json.dumps(report, indent=2))
     (OUT / "ingest.json").write_text(json.dumps(report, indent=2) + "\n")
     ok_rate = report["ingest_over_read_rate"] >= 0.5
     ok_mem = report["ingest"]["peak_rss_mb"] < 1024
-    print(f"goal rate >= 0.5x h5py read: {'met' if ok_rate else 'NOT met'}; peak memory < 1 GB: {'met' if ok_mem else 'NOT met'}")
+    print(
+        f"goal rate >= 0.5x h5py read: {'met' if ok_rate else 'NOT met'}; peak memory < 1 GB: {'met' if ok_mem else 'NOT met'}"
+    )
     shutil.rmtree(warehouse, ignore_errors=True)
     if not args.keep:
         path.unlink()

@@ -49,10 +49,14 @@ COMMITS, COMMIT_FRAMES = 20, 256
 SCALARS = "patch_index INTEGER, objectness FLOAT, logit_shift FLOAT, logit_scale FLOAT, vector_id BIGINT"
 KEY = "dataset VARCHAR, episode_id VARCHAR, step_index INTEGER, camera VARCHAR"
 DDL = {
-    "A": [f"CREATE TABLE boxes ({KEY}, detector_key VARCHAR, rank INTEGER, {SCALARS}, "
-          "PRIMARY KEY (dataset, episode_id, step_index, camera, detector_key, rank))"],
-    "B": [f"CREATE TABLE frame_keys (frame_id BIGINT, {KEY}, PRIMARY KEY (dataset, episode_id, step_index, camera))",
-          f"CREATE TABLE boxes ({KEY}, frame_id BIGINT, detector_key VARCHAR, rank INTEGER, {SCALARS})"],
+    "A": [
+        f"CREATE TABLE boxes ({KEY}, detector_key VARCHAR, rank INTEGER, {SCALARS}, "
+        "PRIMARY KEY (dataset, episode_id, step_index, camera, detector_key, rank))"
+    ],
+    "B": [
+        f"CREATE TABLE frame_keys (frame_id BIGINT, {KEY}, PRIMARY KEY (dataset, episode_id, step_index, camera))",
+        f"CREATE TABLE boxes ({KEY}, frame_id BIGINT, detector_key VARCHAR, rank INTEGER, {SCALARS})",
+    ],
 }
 
 
@@ -62,16 +66,21 @@ def rows(first: int, count: int, per_frame: int, detector_key: str) -> pa.Table:
     episodes = pa.array([f"demo_{e:07d}" for e in frame // STEPS])
     take = pa.array(np.repeat(np.arange(count), per_frame))
     n = count * per_frame
-    return pa.table({
-        "dataset": pa.array(["can_pick"] * n), "episode_id": episodes.take(take),
-        "step_index": pa.array(np.repeat(frame % STEPS, per_frame).astype(np.int32)),
-        "camera": pa.array(["agentview"] * n), "detector_key": pa.array([detector_key] * n),
-        "rank": pa.array(np.tile(np.arange(per_frame, dtype=np.int32), count)),
-        "patch_index": pa.array(np.random.default_rng(first).integers(0, 576, n, dtype=np.int32)),
-        "objectness": pa.nulls(n, pa.float32()),
-        "logit_shift": pa.array(np.full(n, -0.5, np.float32)), "logit_scale": pa.array(np.full(n, 1.5, np.float32)),
-        "vector_id": pa.array(np.repeat(frame, per_frame) * per_frame + np.tile(np.arange(per_frame), count)),
-    })
+    return pa.table(
+        {
+            "dataset": pa.array(["can_pick"] * n),
+            "episode_id": episodes.take(take),
+            "step_index": pa.array(np.repeat(frame % STEPS, per_frame).astype(np.int32)),
+            "camera": pa.array(["agentview"] * n),
+            "detector_key": pa.array([detector_key] * n),
+            "rank": pa.array(np.tile(np.arange(per_frame, dtype=np.int32), count)),
+            "patch_index": pa.array(np.random.default_rng(first).integers(0, 576, n, dtype=np.int32)),
+            "objectness": pa.nulls(n, pa.float32()),
+            "logit_shift": pa.array(np.full(n, -0.5, np.float32)),
+            "logit_scale": pa.array(np.full(n, 1.5, np.float32)),
+            "vector_id": pa.array(np.repeat(frame, per_frame) * per_frame + np.tile(np.arange(per_frame), count)),
+        }
+    )
 
 
 def insert(con, layout: str, batch: pa.Table) -> int:
@@ -91,8 +100,12 @@ def memory(con) -> dict:
     tags = dict(con.execute("SELECT tag, memory_usage_bytes FROM duckdb_memory()").fetchall())
     status = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines())
     mb = lambda b: round(b / 2**20, 1)  # noqa: E731
-    return {"duckdb_mb": mb(sum(tags.values())), "art_mb": mb(tags.get("ART_INDEX", 0)),
-            "rss_mb": mb(int(status["VmRSS"].split()[0]) * 1024), "peak_rss_mb": mb(int(status["VmHWM"].split()[0]) * 1024)}
+    return {
+        "duckdb_mb": mb(sum(tags.values())),
+        "art_mb": mb(tags.get("ART_INDEX", 0)),
+        "rss_mb": mb(int(status["VmRSS"].split()[0]) * 1024),
+        "peak_rss_mb": mb(int(status["VmHWM"].split()[0]) * 1024),
+    }
 
 
 def load(args, layout: str) -> dict:
@@ -108,13 +121,20 @@ def load(args, layout: str) -> dict:
         assert insert(con, layout, batch) == batch.num_rows
         if (first // chunk) % max(1, args.frames // chunk // 10) == 0:
             done = first + batch.num_rows // args.boxes_per_frame
-            print(f"  {layout} load: {done:,} frames, {time.perf_counter() - started:.0f} s", file=sys.stderr, flush=True)
+            print(
+                f"  {layout} load: {done:,} frames, {time.perf_counter() - started:.0f} s", file=sys.stderr, flush=True
+            )
     bulk_s, after_load = time.perf_counter() - started, memory(con)
     started = time.perf_counter()
     con.execute("CHECKPOINT")
     checkpoint_s = time.perf_counter() - started
-    out = {"bulk_s": round(bulk_s, 1), "checkpoint_s": round(checkpoint_s, 2), "file_mb": round(path.stat().st_size / 2**20, 1),
-           "after_load": after_load, "after_checkpoint": memory(con)}
+    out = {
+        "bulk_s": round(bulk_s, 1),
+        "checkpoint_s": round(checkpoint_s, 2),
+        "file_mb": round(path.stat().st_size / 2**20, 1),
+        "after_load": after_load,
+        "after_checkpoint": memory(con),
+    }
     con.close()
     return out
 
@@ -143,9 +163,13 @@ def commits(args, layout: str) -> dict:
             started += time.perf_counter() - paused
         con.close()
         seconds.append(time.perf_counter() - started)
-    out.update(first_commit_s=round(seconds[0], 3), median_commit_s=round(statistics.median(seconds), 3),
-               commit_s=[round(s, 3) for s in seconds], file_mb_after_commits=round(Path(path).stat().st_size / 2**20, 1),
-               peak_rss_mb_after_commits=memory(duckdb.connect())["peak_rss_mb"])
+    out.update(
+        first_commit_s=round(seconds[0], 3),
+        median_commit_s=round(statistics.median(seconds), 3),
+        commit_s=[round(s, 3) for s in seconds],
+        file_mb_after_commits=round(Path(path).stat().st_size / 2**20, 1),
+        peak_rss_mb_after_commits=memory(duckdb.connect())["peak_rss_mb"],
+    )
     return out
 
 
@@ -164,15 +188,32 @@ def main() -> None:
         return
     load_start, started = [round(x, 2) for x in os.getloadavg()], time.strftime("%Y-%m-%d %H:%M:%S")
     work = Path(tempfile.mkdtemp(prefix="key_index_", dir=args.work_dir))
-    print(f"{args.frames:,} frames x {args.boxes_per_frame} boxes, key {args.detector_key!r} ({len(args.detector_key)} chars), "
-          f"duckdb {duckdb.__version__}, load average {load_start}, in {work}", flush=True)
+    print(
+        f"{args.frames:,} frames x {args.boxes_per_frame} boxes, key {args.detector_key!r} ({len(args.detector_key)} chars), "
+        f"duckdb {duckdb.__version__}, load average {load_start}, in {work}",
+        flush=True,
+    )
     results = {}
     try:
         for layout in "AB":
             results[layout] = {}
             for phase in ("load", "commits"):
-                passed = (f"--{k.replace('_', '-')}={v}" for k, v in vars(args).items() if k not in ("phase", "layout", "work_dir"))
-                command = [sys.executable, __file__, "--phase", phase, "--layout", layout, "--work-dir", str(work), *passed]
+                passed = (
+                    f"--{k.replace('_', '-')}={v}"
+                    for k, v in vars(args).items()
+                    if k not in ("phase", "layout", "work_dir")
+                )
+                command = [
+                    sys.executable,
+                    __file__,
+                    "--phase",
+                    phase,
+                    "--layout",
+                    layout,
+                    "--work-dir",
+                    str(work),
+                    *passed,
+                ]
                 done = subprocess.run(command, check=True, stdout=subprocess.PIPE, text=True)
                 results[layout].update(json.loads(done.stdout.splitlines()[-1]))
             done = results[layout]
@@ -180,12 +221,24 @@ def main() -> None:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     a, b = results["A"], results["B"]
-    lines = [("file after CHECKPOINT, MB", a["file_mb"], b["file_mb"]),
-             ("bulk load, s", a["bulk_s"], b["bulk_s"]), ("CHECKPOINT after load, s", a["checkpoint_s"], b["checkpoint_s"])]
+    lines = [
+        ("file after CHECKPOINT, MB", a["file_mb"], b["file_mb"]),
+        ("bulk load, s", a["bulk_s"], b["bulk_s"]),
+        ("CHECKPOINT after load, s", a["checkpoint_s"], b["checkpoint_s"]),
+    ]
     for when in ("after_load", "after_checkpoint", "after_open", "after_open_and_commit"):
         lines += [(f"{when}: {k}", a[when][k], b[when][k]) for k in ("duckdb_mb", "art_mb", "rss_mb", "peak_rss_mb")]
-    lines += [(k, a[k], b[k]) for k in ("open_s", "first_count_s", "first_commit_s", "median_commit_s",
-                                        "peak_rss_mb_after_commits", "file_mb_after_commits")]
+    lines += [
+        (k, a[k], b[k])
+        for k in (
+            "open_s",
+            "first_count_s",
+            "first_commit_s",
+            "median_commit_s",
+            "peak_rss_mb_after_commits",
+            "file_mb_after_commits",
+        )
+    ]
     print(f"\n{'':40} {'A (format 3: PK)':>18} {'B (format 4)':>14}")
     for name, x, y in lines:
         print(f"{name:40} {x:>18} {y:>14}")
@@ -194,9 +247,17 @@ def main() -> None:
     out = ROOT / "bench" / "out" / "key_index.json"
     record = json.loads(out.read_text()) if out.exists() else {}
     record[f"{args.frames} frames, {len(args.detector_key)}-char key"] = {
-        "frames": args.frames, "boxes_per_frame": args.boxes_per_frame, "chunk_rows": args.chunk_rows,
-        "detector_key": args.detector_key, "duckdb": duckdb.__version__, "started": started,
-        "load_average_start": load_start, "load_average_end": load_end, "A": a, "B": b}
+        "frames": args.frames,
+        "boxes_per_frame": args.boxes_per_frame,
+        "chunk_rows": args.chunk_rows,
+        "detector_key": args.detector_key,
+        "duckdb": duckdb.__version__,
+        "started": started,
+        "load_average_start": load_start,
+        "load_average_end": load_end,
+        "A": a,
+        "B": b,
+    }
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(record, indent=1))
     print(f"wrote {out}")

@@ -77,19 +77,39 @@ def build_and_export(work: Path) -> dict:
     warehouse = Warehouse(work / "warehouse")
     ingest_source(warehouse, IngestConfig("robomimic", str(source), "peer"), progress=False)
     models = {k: str(v) for k, v in write_tiny_models(work / "tiny").items()}
-    run_embed(warehouse, EmbedConfig("peer", detector=models["owlvit"], clip=models["clip"], dtype="fp32",
-                                     top_k=16, k_crop=16), progress=False)
+    run_embed(
+        warehouse,
+        EmbedConfig("peer", detector=models["owlvit"], clip=models["clip"], dtype="fp32", top_k=16, k_crop=16),
+        progress=False,
+    )
     flags = ["--detector", models["owlvit"], "--clip", models["clip"], "--warehouse", str(warehouse.root)]
     if main(["retrieve", TASK, "--dataset", "peer", *flags]) != 0:
         raise SystemExit("zsbr retrieve failed")
     exported = work / "peer_zsbr.hdf5"
-    if main(["export", TASK, "--dataset", "peer", "--to", "robomimic", str(exported),
-             "--warehouse", str(warehouse.root)]) != 0:
+    if (
+        main(
+            [
+                "export",
+                TASK,
+                "--dataset",
+                "peer",
+                "--to",
+                "robomimic",
+                str(exported),
+                "--warehouse",
+                str(warehouse.root),
+            ]
+        )
+        != 0
+    ):
         raise SystemExit("zsbr export failed")
     with db.read(warehouse) as con:
-        rows = con.execute("SELECT e.episode_id, r.retrieved, e.num_steps FROM episodes AS e LEFT JOIN retrievals AS r "
-                           "ON r.dataset = e.dataset AND r.episode_id = e.episode_id AND r.task = ? "
-                           "WHERE e.dataset = 'peer'", [TASK]).fetchall()
+        rows = con.execute(
+            "SELECT e.episode_id, r.retrieved, e.num_steps FROM episodes AS e LEFT JOIN retrievals AS r "
+            "ON r.dataset = e.dataset AND r.episode_id = e.episode_id AND r.task = ? "
+            "WHERE e.dataset = 'peer'",
+            [TASK],
+        ).fetchall()
     order = sorted(rows, key=lambda r: int(r[0].rsplit("_", 1)[1]))
     expected = {
         f"zsbr_{TASK}": [r for r in order if r[1]],
@@ -98,14 +118,19 @@ def build_and_export(work: Path) -> dict:
     }
     return {
         "exported": str(exported),
-        "expected": {key: {"demos": [r[0] for r in rs], "count_sequences": sum(r[2] for r in rs)}
-                     for key, rs in expected.items()},
+        "expected": {
+            key: {"demos": [r[0] for r in rs], "count_sequences": sum(r[2] for r in rs)} for key, rs in expected.items()
+        },
     }
 
 
 def run_peer(python: str, exported: str, keys: list) -> dict:
-    result = subprocess.run([python, "-c", PEER, exported, json.dumps(keys), json.dumps(OBS_KEYS)],
-                            capture_output=True, text=True, timeout=600)
+    result = subprocess.run(
+        [python, "-c", PEER, exported, json.dumps(keys), json.dumps(OBS_KEYS)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     if result.returncode != 0:
         print(result.stderr[-3000:], file=sys.stderr)
         raise ZsbrError(f"robomimic could not read the export ({python}): its error is above")
@@ -115,11 +140,16 @@ def run_peer(python: str, exported: str, keys: list) -> dict:
 @entry_point("bench/peer_robomimic")
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--robomimic-python", default="/tmp/robomimic-venv/bin/python",
-                        help="python of a venv with robomimic 0.3.0 installed")
+    parser.add_argument(
+        "--robomimic-python",
+        default="/tmp/robomimic-venv/bin/python",
+        help="python of a venv with robomimic 0.3.0 installed",
+    )
     args = parser.parse_args()
     if not Path(args.robomimic_python).exists():
-        raise ZsbrError(f"no {args.robomimic_python}: install robomimic 0.3.0 into a venv of its own (see the docstring)")
+        raise ZsbrError(
+            f"no {args.robomimic_python}: install robomimic 0.3.0 into a venv of its own (see the docstring)"
+        )
     with tempfile.TemporaryDirectory(prefix="zsbr-peer-") as work:
         zsbr_side = build_and_export(Path(work))
         keys = [f"zsbr_{TASK}", f"zsbr_{TASK}_failure", None]
@@ -129,15 +159,23 @@ def main() -> int:
         read = peer["keys"][key]
         same = read["demos"] == expected["demos"] and read["count_sequences"] == expected["count_sequences"]
         ok &= same
-        print(f"{'OK  ' if same else 'DIFF'} filter_by_attribute={key}: robomimic read {len(read['demos'])} demos "
-              f"{read['demos']} ({read['count_sequences']} sequences); zsbr decided {expected['demos']} "
-              f"({expected['count_sequences']})")
-    report = {"robomimic_version": peer["robomimic_version"], "ok": ok, "expected": zsbr_side["expected"],
-              "robomimic": peer["keys"]}
+        print(
+            f"{'OK  ' if same else 'DIFF'} filter_by_attribute={key}: robomimic read {len(read['demos'])} demos "
+            f"{read['demos']} ({read['count_sequences']} sequences); zsbr decided {expected['demos']} "
+            f"({expected['count_sequences']})"
+        )
+    report = {
+        "robomimic_version": peer["robomimic_version"],
+        "ok": ok,
+        "expected": zsbr_side["expected"],
+        "robomimic": peer["keys"],
+    }
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps(report, indent=1) + "\n")
-    print(f"robomimic {peer['robomimic_version']}: {'reads exactly the exported demos' if ok else 'MISMATCH'}; "
-          f"wrote {OUT.relative_to(ROOT)}")
+    print(
+        f"robomimic {peer['robomimic_version']}: {'reads exactly the exported demos' if ok else 'MISMATCH'}; "
+        f"wrote {OUT.relative_to(ROOT)}"
+    )
     return 0 if ok else 1
 
 

@@ -87,28 +87,48 @@ def chunk_arrays(seed: int, start: int, m: int) -> dict:
 def chunk_rows(arrays: dict, start: int, m: int, detector_key: str, clip_key: str) -> dict[str, pa.Table]:
     """The cache rows of one chunk, as the embed's mapper hands them over (storage.cache.row_schema)."""
     episodes = [f"ep_{i:07d}" for i in range(start, start + m)]
-    frame_key = {"dataset": [DATASET] * m, "episode_id": episodes, "step_index": np.full(m, 49, np.int32),
-                 "camera": [CAMERA] * m}
-    per_box = {k: np.repeat(np.asarray(v, dtype=object if k != "step_index" else np.int32), BOXES)
-               for k, v in frame_key.items()}
+    frame_key = {
+        "dataset": [DATASET] * m,
+        "episode_id": episodes,
+        "step_index": np.full(m, 49, np.int32),
+        "camera": [CAMERA] * m,
+    }
+    per_box = {
+        k: np.repeat(np.asarray(v, dtype=object if k != "step_index" else np.int32), BOXES)
+        for k, v in frame_key.items()
+    }
     ranks = np.tile(np.arange(BOXES, dtype=np.int32), m)
-    boxes = pa.table({
-        **{k: pa.array(v) for k, v in per_box.items()},
-        "detector_key": pa.array([detector_key] * (m * BOXES)), "rank": ranks, "patch_index": ranks,
-        "box_cxcywh": vectors(np.tile(np.float32([[0.5, 0.5, 0.2, 0.2]]), (m * BOXES, 1))),
-        "box_xyxy": vectors(np.tile(np.float32([[34, 34, 50, 50]]), (m * BOXES, 1))),
-        "objectness": pa.nulls(m * BOXES, pa.float32()),
-        "logit_shift": arrays["shift"], "logit_scale": arrays["scale"], "class_embed": vectors(arrays["class_embed"]),
-    })
-    crops = pa.table({
-        **{k: pa.array(v) for k, v in per_box.items()},
-        "detector_key": pa.array([detector_key] * (m * CROPS)), "rank": ranks,
-        "clip_key": pa.array([clip_key] * (m * CROPS)),
-        "crop_xyxy": vectors(np.tile(np.int32([[34, 34, 50, 50]]), (m * CROPS, 1))),
-        "image_embed": vectors(arrays["crop_embed"]),
-    })
-    frames = pa.table({**{k: pa.array(v) for k, v in frame_key.items()},
-                       "clip_key": pa.array([clip_key] * m), "image_embed": vectors(arrays["frame_embed"])})
+    boxes = pa.table(
+        {
+            **{k: pa.array(v) for k, v in per_box.items()},
+            "detector_key": pa.array([detector_key] * (m * BOXES)),
+            "rank": ranks,
+            "patch_index": ranks,
+            "box_cxcywh": vectors(np.tile(np.float32([[0.5, 0.5, 0.2, 0.2]]), (m * BOXES, 1))),
+            "box_xyxy": vectors(np.tile(np.float32([[34, 34, 50, 50]]), (m * BOXES, 1))),
+            "objectness": pa.nulls(m * BOXES, pa.float32()),
+            "logit_shift": arrays["shift"],
+            "logit_scale": arrays["scale"],
+            "class_embed": vectors(arrays["class_embed"]),
+        }
+    )
+    crops = pa.table(
+        {
+            **{k: pa.array(v) for k, v in per_box.items()},
+            "detector_key": pa.array([detector_key] * (m * CROPS)),
+            "rank": ranks,
+            "clip_key": pa.array([clip_key] * (m * CROPS)),
+            "crop_xyxy": vectors(np.tile(np.int32([[34, 34, 50, 50]]), (m * CROPS, 1))),
+            "image_embed": vectors(arrays["crop_embed"]),
+        }
+    )
+    frames = pa.table(
+        {
+            **{k: pa.array(v) for k, v in frame_key.items()},
+            "clip_key": pa.array([clip_key] * m),
+            "image_embed": vectors(arrays["frame_embed"]),
+        }
+    )
     return {"boxes": boxes, "crops": crops, "frame_embeds": frames}
 
 
@@ -121,7 +141,9 @@ def commit(warehouse: Warehouse, tables: dict[str, pa.Table], vector_dtype: str)
     return time.perf_counter() - began
 
 
-def build_cache(warehouse: Warehouse, n: int, detector_key: str, clip_key: str, vector_dtype: str, seed: int = 0) -> None:
+def build_cache(
+    warehouse: Warehouse, n: int, detector_key: str, clip_key: str, vector_dtype: str, seed: int = 0
+) -> None:
     for start in range(0, n, CHUNK):
         m = min(CHUNK, n - start)
         commit(warehouse, chunk_rows(chunk_arrays(seed, start, m), start, m, detector_key, clip_key), vector_dtype)
@@ -135,7 +157,9 @@ def commit_latency(warehouse: Warehouse, n: int, detector_key: str, clip_key: st
     for i in range(5):
         start = n + i * COMMIT_FRAMES
         arrays = chunk_arrays(1, start, COMMIT_FRAMES)
-        seconds.append(commit(warehouse, chunk_rows(arrays, start, COMMIT_FRAMES, detector_key, clip_key), vector_dtype))
+        seconds.append(
+            commit(warehouse, chunk_rows(arrays, start, COMMIT_FRAMES, detector_key, clip_key), vector_dtype)
+        )
     return statistics.median(seconds)
 
 
@@ -150,7 +174,9 @@ def floor_arithmetic(arrays: dict, q: np.ndarray, s: np.ndarray, f: np.ndarray, 
     return detected & (margin > 0)
 
 
-def numpy_floor(n: int, q: np.ndarray, s: np.ndarray, f: np.ndarray, threshold: float, seed: int = 0) -> tuple[float, np.ndarray]:
+def numpy_floor(
+    n: int, q: np.ndarray, s: np.ndarray, f: np.ndarray, threshold: float, seed: int = 0
+) -> tuple[float, np.ndarray]:
     """The floor's seconds (arithmetic only, over arrays in memory, chunk by chunk) and its
     decisions per frame."""
     seconds, decisions = 0.0, []
@@ -169,10 +195,20 @@ def mapped_floor(warehouse: Warehouse, n: int, q, s, f, threshold: float, seed: 
     vectors costs any program, before zsbr's own work. The shifts and scales come from the
     generator (they are DuckDB columns, not part of a file's cost)."""
     with db.read(warehouse) as con:
-        files = {t: con.execute("SELECT file, dim, dtype FROM vector_files WHERE table_name = ?", [t]).fetchall()[0]
-                 for t in ("boxes", "crops")}
-    maps = {t: (np.memmap(vectors_module.vectors_dir(warehouse.root) / name, dtype=np.uint8, mode="r")
-                .reshape(-1, vectors_module.row_bytes(dtype, dim)), dtype, dim) for t, (name, dim, dtype) in files.items()}
+        files = {
+            t: con.execute("SELECT file, dim, dtype FROM vector_files WHERE table_name = ?", [t]).fetchall()[0]
+            for t in ("boxes", "crops")
+        }
+    maps = {
+        t: (
+            np.memmap(vectors_module.vectors_dir(warehouse.root) / name, dtype=np.uint8, mode="r").reshape(
+                -1, vectors_module.row_bytes(dtype, dim)
+            ),
+            dtype,
+            dim,
+        )
+        for t, (name, dim, dtype) in files.items()
+    }
 
     def rows(table: str, start: int, stop: int) -> np.ndarray:
         raw, dtype, dim = maps[table]
@@ -180,7 +216,7 @@ def mapped_floor(warehouse: Warehouse, n: int, q, s, f, threshold: float, seed: 
         if dtype == "fp32":
             return raw.view("<f4")
         parts = []
-        for block in (raw[i: i + 4096] for i in range(0, len(raw), 4096)):  # widened a slice at a time
+        for block in (raw[i : i + 4096] for i in range(0, len(raw), 4096)):  # widened a slice at a time
             if dtype == "int8":  # a float32 scale, then dim int8 values
                 scale = np.ascontiguousarray(block[:, :4]).view("<f4")
                 parts.append(block[:, 4:].view(np.int8).astype(np.float32) * scale)
@@ -236,7 +272,10 @@ def naive_seconds_per_frame() -> tuple[float, str]:
         for result in results.get("results", results if isinstance(results, list) else []):
             if result.get("dtype") == "fp32" and result.get("naive_task_seconds"):
                 return result["naive_task_seconds"] / result["frames"], f"{path.relative_to(ROOT)} (fp32)"
-    return RECORDED_NAIVE_SECONDS_PER_FRAME, "bench/README.md figures (OWL-ViT B/32 0.57 frames/s + CLIP 6.5 crops/s, fp32)"
+    return (
+        RECORDED_NAIVE_SECONDS_PER_FRAME,
+        "bench/README.md figures (OWL-ViT B/32 0.57 frames/s + CLIP 6.5 crops/s, fp32)",
+    )
 
 
 def disk_bytes(root: Path) -> int:
@@ -245,16 +284,24 @@ def disk_bytes(root: Path) -> int:
 
 def new_task(con, name: str) -> Task:
     """A task no cache row has seen: its prompts are new, so the text encoders run."""
-    task = Task(name, (f"wooden peg {name}",), (f"wooden square nut on wooden rod {name}",), (f"wooden rod {name}",),
-                "bench", "bench", threshold=0.1)
+    task = Task(
+        name,
+        (f"wooden peg {name}",),
+        (f"wooden square nut on wooden rod {name}",),
+        (f"wooden rod {name}",),
+        "bench",
+        "bench",
+        threshold=0.1,
+    )
     add_task(con, task)
     return task
 
 
 def decisions(con, task: str, n: int) -> np.ndarray:
     """The written decisions of a task in frame order (episode ids are numbered in frame order)."""
-    written = con.sql("SELECT episode_id, retrieved FROM retrievals WHERE task = $t ORDER BY episode_id",
-                      params={"t": task}).to_arrow_table()
+    written = con.sql(
+        "SELECT episode_id, retrieved FROM retrievals WHERE task = $t ORDER BY episode_id", params={"t": task}
+    ).to_arrow_table()
     assert written.num_rows == n, (written.num_rows, n)
     return written["retrieved"].to_numpy(zero_copy_only=False)
 
@@ -272,34 +319,56 @@ def bench_size(n: int, detector, clip, repeat: int, vector_dtype: str, work_dir:
                 task = new_task(con, f"bench_{i}")
                 with PeakRSS() as memory:
                     summary = retrieve(con, task, RetrieveConfig(task.name, DATASET), detector, clip)
-                q, s, f = (np.float32(con.execute(
-                    "SELECT embed FROM task_prompt_embeds WHERE task = $t AND role = $r", {"t": task.name, "r": role}
-                ).fetchall()[0][0]) for role in ("detect", "success", "failure"))
+                q, s, f = (
+                    np.float32(
+                        con.execute(
+                            "SELECT embed FROM task_prompt_embeds WHERE task = $t AND role = $r",
+                            {"t": task.name, "r": role},
+                        ).fetchall()[0][0]
+                    )
+                    for role in ("detect", "success", "failure")
+                )
                 written[task.name] = decisions(con, task.name, n)
             floor, expected = numpy_floor(n, q, s, f, task.threshold)
             mapped = mapped_floor(warehouse, n, q, s, f, task.threshold)
             seconds = summary.seconds
-            runs.append({
-                "end_to_end_seconds": seconds["total"], "text_encode_seconds": seconds["prompts"],
-                "without_text_encoders_seconds": seconds["total"] - seconds["prompts"],
-                "scores_seconds": seconds["scores"], "sql_seconds": seconds["sql"], "write_seconds": seconds["write"],
-                "floor_seconds": floor, "mapped_floor_seconds": mapped, "peak_added_mb": memory.added_mb, "retrieved": summary.count_retrieved,
-                "decisions_agreeing_with_floor": float(np.mean(written[task.name] == expected)),
-            })
+            runs.append(
+                {
+                    "end_to_end_seconds": seconds["total"],
+                    "text_encode_seconds": seconds["prompts"],
+                    "without_text_encoders_seconds": seconds["total"] - seconds["prompts"],
+                    "scores_seconds": seconds["scores"],
+                    "sql_seconds": seconds["sql"],
+                    "write_seconds": seconds["write"],
+                    "floor_seconds": floor,
+                    "mapped_floor_seconds": mapped,
+                    "peak_added_mb": memory.added_mb,
+                    "retrieved": summary.count_retrieved,
+                    "decisions_agreeing_with_floor": float(np.mean(written[task.name] == expected)),
+                }
+            )
         latency = commit_latency(warehouse, n, detector.model_key, clip.model_key, vector_dtype)
     best = min(runs, key=lambda r: r["without_text_encoders_seconds"])  # the fastest run, whole
     floor = min(r["floor_seconds"] for r in runs)
     mapped = min(r["mapped_floor_seconds"] for r in runs)
     return {
-        "frames": n, "vector_dtype": vector_dtype, "vectors": n * (BOXES + CROPS + 1), "build_seconds": build_seconds,
-        "runs": runs, "best": best, "floor_seconds": floor, "mapped_floor_seconds": mapped,
+        "frames": n,
+        "vector_dtype": vector_dtype,
+        "vectors": n * (BOXES + CROPS + 1),
+        "build_seconds": build_seconds,
+        "runs": runs,
+        "best": best,
+        "floor_seconds": floor,
+        "mapped_floor_seconds": mapped,
         "without_text_encoders_over_mapped_floor": best["without_text_encoders_seconds"] / mapped,
         "end_to_end_over_floor": best["end_to_end_seconds"] / floor,
         "without_text_encoders_over_floor": best["without_text_encoders_seconds"] / floor,
         "peak_added_mb": max(r["peak_added_mb"] for r in runs),
         "decisions_agreeing_with_floor": min(r["decisions_agreeing_with_floor"] for r in runs),
-        "bytes_on_disk": bytes_on_disk, "bytes_per_frame": bytes_on_disk / n,
-        "commit_seconds": latency, "decisions": written,
+        "bytes_on_disk": bytes_on_disk,
+        "bytes_per_frame": bytes_on_disk / n,
+        "commit_seconds": latency,
+        "decisions": written,
     }
 
 
@@ -319,7 +388,10 @@ def report(results: list[dict], naive_per_frame: float, naive_source: str) -> st
         ("end to end / floor", lambda r: f"{r['end_to_end_over_floor']:.1f}"),
         ("peak memory added (MB, goal <= 1024)", lambda r: f"{r['peak_added_mb']:.0f}"),
         ("decisions equal to the floor's", lambda r: f"{r['decisions_agreeing_with_floor']:.4f}"),
-        ("decisions changed vs fp32", lambda r: "-" if r.get("changed_vs_fp32") is None else f"{r['changed_vs_fp32']:.5f}"),
+        (
+            "decisions changed vs fp32",
+            lambda r: "-" if r.get("changed_vs_fp32") is None else f"{r['changed_vs_fp32']:.5f}",
+        ),
         ("cache on disk (GB)", lambda r: f"{r['bytes_on_disk'] / 1e9:.2f}"),
         ("cache bytes per frame (KB)", lambda r: f"{r['bytes_per_frame'] / 1e3:.1f}"),
         ("embed commit, 256 frames (s)", lambda r: f"{r['commit_seconds']:.3f}"),
@@ -333,20 +405,29 @@ def report(results: list[dict], naive_per_frame: float, naive_source: str) -> st
 
 def figures(sizes: list[int]) -> list:
     """The figures --baseline compares (bench/baseline.py); older revisions' JSON has the same keys."""
+
     def at(n, get):
         def value(result):
             found = [r for r in result["results"] if r["frames"] == n and r.get("vector_dtype", "fp32") == "fp32"]
             return get(found[0]) if found else None
+
         return value
 
-    return [row for n in sizes for row in (
-        (f"{n:,}: end to end (s)", at(n, lambda r: r["best"]["end_to_end_seconds"]), "{:.3f}"),
-        (f"{n:,}: less text encoders (s)",
-         at(n, lambda r: r["best"]["end_to_end_seconds"] - r["best"]["text_encode_seconds"]), "{:.3f}"),
-        (f"{n:,}: numpy floor (s)", at(n, lambda r: r["floor_seconds"]), "{:.3f}"),
-        (f"{n:,}: peak memory added (MB)", at(n, lambda r: r["peak_added_mb"]), "{:.0f}"),
-        (f"{n:,}: decisions equal to floor", at(n, lambda r: r["decisions_agreeing_with_floor"]), "{:.4f}"),
-    )]
+    return [
+        row
+        for n in sizes
+        for row in (
+            (f"{n:,}: end to end (s)", at(n, lambda r: r["best"]["end_to_end_seconds"]), "{:.3f}"),
+            (
+                f"{n:,}: less text encoders (s)",
+                at(n, lambda r: r["best"]["end_to_end_seconds"] - r["best"]["text_encode_seconds"]),
+                "{:.3f}",
+            ),
+            (f"{n:,}: numpy floor (s)", at(n, lambda r: r["floor_seconds"]), "{:.3f}"),
+            (f"{n:,}: peak memory added (MB)", at(n, lambda r: r["peak_added_mb"]), "{:.0f}"),
+            (f"{n:,}: decisions equal to floor", at(n, lambda r: r["decisions_agreeing_with_floor"]), "{:.4f}"),
+        )
+    ]
 
 
 @entry_point("bench/retrieve")
@@ -356,14 +437,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=3, help="new tasks timed per size (best reported)")
     parser.add_argument("--vector-dtype", default="fp32", help="storage dtypes, comma-separated: fp32,fp16,int8")
     parser.add_argument("--work-dir", default=None, help="where the caches are built (default: the system temp dir)")
-    parser.add_argument("--models", default=str(OUT / "models" / "base"),
-                        help="directory of default-size random models (written there if absent)")
+    parser.add_argument(
+        "--models",
+        default=str(OUT / "models" / "base"),
+        help="directory of default-size random models (written there if absent)",
+    )
     add_baseline_argument(parser)
     args = parser.parse_args(argv)
     sizes = [int(x) for x in args.frames.split(",")]
     if args.baseline:
-        return compare(__file__, sys.argv[1:] if argv is None else argv, args.baseline, figures(sizes),
-                       rounds=args.baseline_rounds, output="bench/out/retrieve.json")
+        return compare(
+            __file__,
+            sys.argv[1:] if argv is None else argv,
+            args.baseline,
+            figures(sizes),
+            rounds=args.baseline_rounds,
+            output="bench/out/retrieve.json",
+        )
     from zsbr.models import load_clip, load_detector
     from zsbr.models.tiny import write_random_models
 
@@ -388,13 +478,20 @@ def main(argv: list[str] | None = None) -> int:
     text = report(results, naive_per_frame, naive_source)
     load = os.getloadavg()
     print("\nSPEED ONLY: random-weight text encoders and synthetic vectors; no score means anything.")
-    print(f"{os.cpu_count()} cores, load average {load_at_start[0]:.1f} at start, {load[0]:.1f} at end "
-          "(other jobs slow every figure alike)")
+    print(
+        f"{os.cpu_count()} cores, load average {load_at_start[0]:.1f} at start, {load[0]:.1f} at end "
+        "(other jobs slow every figure alike)"
+    )
     print(text)
     OUT.mkdir(parents=True, exist_ok=True)
-    meta = {"machine": platform.platform(), "cpus": os.cpu_count(), "load_average": load,
-            "load_average_at_start": load_at_start,
-            "naive_seconds_per_frame": naive_per_frame, "naive_source": naive_source}
+    meta = {
+        "machine": platform.platform(),
+        "cpus": os.cpu_count(),
+        "load_average": load,
+        "load_average_at_start": load_at_start,
+        "naive_seconds_per_frame": naive_per_frame,
+        "naive_source": naive_source,
+    }
     (OUT / "retrieve.json").write_text(json.dumps({"meta": meta, "results": results}, indent=2))
     return 0
 

@@ -87,10 +87,17 @@ def run_local(tmp: Path, source: Path, models: dict, args, threads: int) -> dict
     builder = TimedBuilder()
     summary = run_embed(warehouse, config(models, args), builder=builder, progress=False)
     steady, rate = builder.steady(summary.count_planned)
-    return {"engine": f"local {threads}t", "frames": summary.count_planned, "seconds": summary.seconds,
-            "frames_per_s": summary.count_planned / summary.seconds, "steady_seconds": steady,
-            "steady_frames_per_s": rate, "startup_seconds": builder.seconds, "batches": len(builder.done_at),
-            "dtype": summary.dtype}
+    return {
+        "engine": f"local {threads}t",
+        "frames": summary.count_planned,
+        "seconds": summary.seconds,
+        "frames_per_s": summary.count_planned / summary.seconds,
+        "steady_seconds": steady,
+        "steady_frames_per_s": rate,
+        "startup_seconds": builder.seconds,
+        "batches": len(builder.done_at),
+        "dtype": summary.dtype,
+    }
 
 
 def run_ray(tmp: Path, source: Path, models: dict, args, workers: int) -> dict:
@@ -98,17 +105,30 @@ def run_ray(tmp: Path, source: Path, models: dict, args, workers: int) -> dict:
     summary = run_embed(warehouse, config(models, args, engine="ray", workers=workers), progress=False)
     report = summary.engine_report
     steady = report.last_done_at - report.first_done_at  # first mapper call's end to the last's
-    return {"engine": f"ray {workers}", "frames": summary.count_planned, "seconds": summary.seconds,
-            "frames_per_s": summary.count_planned / summary.seconds, "steady_seconds": steady,
-            "steady_frames_per_s": report.steady_frames_per_s,
-            "startup_seconds": summary.seconds - report.seconds + report.seconds_first_batch,
-            "batches": report.count_batches, "busy_seconds": report.seconds_busy,
-            "ray_report": summary.engine_lines, "dtype": summary.dtype}
+    return {
+        "engine": f"ray {workers}",
+        "frames": summary.count_planned,
+        "seconds": summary.seconds,
+        "frames_per_s": summary.count_planned / summary.seconds,
+        "steady_seconds": steady,
+        "steady_frames_per_s": report.steady_frames_per_s,
+        "startup_seconds": summary.seconds - report.seconds + report.seconds_first_batch,
+        "batches": report.count_batches,
+        "busy_seconds": report.seconds_busy,
+        "ray_report": summary.engine_lines,
+        "dtype": summary.dtype,
+    }
 
 
 def config(models: dict, args, **engine) -> EmbedConfig:
-    return EmbedConfig(dataset="bench", detector=models["owlvit"], clip=models["clip"], dtype=args.dtype,
-                       batch_size=args.batch_size, **engine)
+    return EmbedConfig(
+        dataset="bench",
+        detector=models["owlvit"],
+        clip=models["clip"],
+        dtype=args.dtype,
+        batch_size=args.batch_size,
+        **engine,
+    )
 
 
 def fresh_warehouse(tmp: Path, name: str, source: Path) -> Warehouse:
@@ -136,14 +156,21 @@ def bench_ingest(tmp: Path, size_gb: float, runs: int) -> list[dict]:
         for run in range(runs):
             warehouse = Warehouse(tmp / f"ingest_{engine}_{workers}_{run}")
             began = time.perf_counter()
-            summary = ingest_source(warehouse, IngestConfig("robomimic", str(path), "bench"), progress=False,
-                                    engine=engine, workers=workers)
+            summary = ingest_source(
+                warehouse, IngestConfig("robomimic", str(path), "bench"), progress=False, engine=engine, workers=workers
+            )
             timings.append((time.perf_counter() - began, summary.engine_lines))
             shutil.rmtree(warehouse.root)
         seconds, lines = min(timings, key=lambda t: t[0])
-        rows.append({"engine": engine if workers is None else f"ray {workers}", "seconds": seconds,
-                     "MB_per_s": read["bytes"] / seconds / 1e6, "runs_seconds": [t[0] for t in timings],
-                     "ray_report": lines})
+        rows.append(
+            {
+                "engine": engine if workers is None else f"ray {workers}",
+                "seconds": seconds,
+                "MB_per_s": read["bytes"] / seconds / 1e6,
+                "runs_seconds": [t[0] for t in timings],
+                "ray_report": lines,
+            }
+        )
     for row in rows:
         row["over_read_rate"] = row["MB_per_s"] / rows[0]["MB_per_s"]
     return rows
@@ -163,10 +190,12 @@ def figures(embed: bool, ingest: bool) -> list:
     if embed:
         for e in ENGINES:
             rows.append((f"embed {e}: job frames/s", lambda r, e=e: _row(r["results"], e)["frames_per_s"], "{:.2f}"))
-            rows.append((f"embed {e}: steady frames/s", lambda r, e=e: _row(r["results"], e)["steady_frames_per_s"],
-                         "{:.2f}"))
-        rows.append(("ray overhead per batch (s)", lambda r: r["overhead"]["ray_overhead_seconds_per_batch"],
-                     "{:+.3f}"))
+            rows.append(
+                (f"embed {e}: steady frames/s", lambda r, e=e: _row(r["results"], e)["steady_frames_per_s"], "{:.2f}")
+            )
+        rows.append(
+            ("ray overhead per batch (s)", lambda r: r["overhead"]["ray_overhead_seconds_per_batch"], "{:+.3f}")
+        )
     rows.append(("ray.init (s)", lambda r: r["meta"]["ray_init_seconds"], "{:.1f}"))
     if ingest:
         for e in INGEST_ENGINES:
@@ -182,8 +211,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--dtype", default="auto")
     parser.add_argument("--cpus", type=int, default=os.cpu_count(), help="CPUs of the local Ray cluster")
-    parser.add_argument("--size", choices=("base", "tiny"), default="base", help="tiny: a quick check of the bench itself")
-    parser.add_argument("--ingest-gb", type=float, default=1.0, help="size of the ingest bench file (0: no ingest bench)")
+    parser.add_argument(
+        "--size", choices=("base", "tiny"), default="base", help="tiny: a quick check of the bench itself"
+    )
+    parser.add_argument(
+        "--ingest-gb", type=float, default=1.0, help="size of the ingest bench file (0: no ingest bench)"
+    )
     parser.add_argument("--ingest-runs", type=int, default=2, help="runs of each ingest row (the best is reported)")
     parser.add_argument("--only", choices=("embed", "ingest"), help="run one part of the bench (default: both)")
     parser.add_argument("--out", type=Path, default=OUT / "scale.json")
@@ -192,8 +225,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.baseline:
         output = "bench/out/scale.json" if args.out == OUT / "scale.json" else str(args.out)
         parts = figures(args.only != "ingest", args.only != "embed" and args.ingest_gb > 0)
-        return compare(__file__, sys.argv[1:] if argv is None else argv, args.baseline, parts,
-                       rounds=args.baseline_rounds, output=output)
+        return compare(
+            __file__,
+            sys.argv[1:] if argv is None else argv,
+            args.baseline,
+            parts,
+            rounds=args.baseline_rounds,
+            output=output,
+        )
     import ray
 
     embed, ingest_gb = args.only != "ingest", args.ingest_gb if args.only != "embed" else 0
@@ -222,21 +261,39 @@ def main(argv: list[str] | None = None) -> int:
             ray.shutdown()
     meta = {
         "note": "speed only: default-size RANDOM-weight models; no score means anything",
-        "size": args.size, "batch_size": args.batch_size, "ray_cpus": args.cpus,
+        "size": args.size,
+        "batch_size": args.batch_size,
+        "ray_cpus": args.cpus,
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-        "load_average_before": load_before, "load_average_after": os.getloadavg(), "ray": ray.__version__,
+        "load_average_before": load_before,
+        "load_average_after": os.getloadavg(),
+        "ray": ray.__version__,
         "ray_init_seconds": ray_start,
     }
     overhead = print_embed(results, args, meta) if embed else {}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"meta": meta, "results": results, "overhead": overhead, "ingest": ingest}, indent=2))
+    args.out.write_text(
+        json.dumps({"meta": meta, "results": results, "overhead": overhead, "ingest": ingest}, indent=2)
+    )
     if ingest:
-        print(f"ingest of a {ingest_gb:g} GB robomimic file (MB/s of the arrays read, best of {args.ingest_runs} runs; "
-              f"goal >= 0.5x h5py with 2 workers), load average {load_before[0]:.1f} before, "
-              f"{meta['load_average_after'][0]:.1f} after:")
-        print("\n".join(format_columns([("", lambda r: r["engine"]), ("s", lambda r: f"{r['seconds']:.2f}"),
-                                        ("MB/s", lambda r: f"{r['MB_per_s']:.0f}"),
-                                        ("x h5py read", lambda r: f"{r['over_read_rate']:.2f}")], ingest)))
+        print(
+            f"ingest of a {ingest_gb:g} GB robomimic file (MB/s of the arrays read, best of {args.ingest_runs} runs; "
+            f"goal >= 0.5x h5py with 2 workers), load average {load_before[0]:.1f} before, "
+            f"{meta['load_average_after'][0]:.1f} after:"
+        )
+        print(
+            "\n".join(
+                format_columns(
+                    [
+                        ("", lambda r: r["engine"]),
+                        ("s", lambda r: f"{r['seconds']:.2f}"),
+                        ("MB/s", lambda r: f"{r['MB_per_s']:.0f}"),
+                        ("x h5py read", lambda r: f"{r['over_read_rate']:.2f}"),
+                    ],
+                    ingest,
+                )
+            )
+        )
         for row in ingest:
             if row.get("ray_report"):
                 print(f"{row['engine']}:", *row["ray_report"], sep="\n")
@@ -250,9 +307,12 @@ def print_embed(results: list[dict], args, meta: dict) -> dict:
     per_batch_local = local1["steady_seconds"] / max(local1["batches"] - 1, 1)
     ray1 = results[2]
     per_batch_ray = ray1["steady_seconds"] / max(ray1["batches"] - 1, 1)
-    overhead = {"seconds_per_batch_local_1t": per_batch_local, "seconds_per_batch_ray_1_actor": per_batch_ray,
-                "ray_overhead_seconds_per_batch": per_batch_ray - per_batch_local,
-                "ray_init_seconds": meta["ray_init_seconds"]}
+    overhead = {
+        "seconds_per_batch_local_1t": per_batch_local,
+        "seconds_per_batch_ray_1_actor": per_batch_ray,
+        "ray_overhead_seconds_per_batch": per_batch_ray - per_batch_local,
+        "ray_init_seconds": meta["ray_init_seconds"],
+    }
     rows = [
         ("frames", lambda r: r["frames"]),
         ("dtype", lambda r: r["dtype"].split(" ")[0]),
@@ -261,13 +321,17 @@ def print_embed(results: list[dict], args, meta: dict) -> dict:
         ("start-up s (models, actors)", lambda r: f"{r['startup_seconds']:.1f}"),
         ("job s", lambda r: f"{r['seconds']:.1f}"),
     ]
-    print(f"scale bench ({args.size} owlvit + clip, random weights: SPEED ONLY), batch {args.batch_size}, "
-          f"Ray on {args.cpus} CPUs, load average {meta['load_average_before'][0]:.1f} before, "
-          f"{meta['load_average_after'][0]:.1f} after")
+    print(
+        f"scale bench ({args.size} owlvit + clip, random weights: SPEED ONLY), batch {args.batch_size}, "
+        f"Ray on {args.cpus} CPUs, load average {meta['load_average_before'][0]:.1f} before, "
+        f"{meta['load_average_after'][0]:.1f} after"
+    )
     print("\n".join(format_columns([("", lambda r: r["engine"]), *rows], results)))
-    print(f"ray overhead per batch (1 actor vs local on 1 thread, steady state): "
-          f"{overhead['ray_overhead_seconds_per_batch']:+.3f} s ({per_batch_ray:.3f} vs {per_batch_local:.3f} s); "
-          f"ray.init {meta['ray_init_seconds']:.1f} s")
+    print(
+        f"ray overhead per batch (1 actor vs local on 1 thread, steady state): "
+        f"{overhead['ray_overhead_seconds_per_batch']:+.3f} s ({per_batch_ray:.3f} vs {per_batch_local:.3f} s); "
+        f"ray.init {meta['ray_init_seconds']:.1f} s"
+    )
     return overhead
 
 

@@ -70,14 +70,16 @@ FIGURES = [
 def bench_training(root: Path, steps: int, warmup: int, episodes: int, length: int, config_path: Path) -> dict:
     config = build_config("bench", "all", config_path=config_path, steps=steps)
     warehouse = Warehouse(root / "warehouse")
-    path = write_robomimic_hdf5(root / "bench.hdf5", lengths=[length] * episodes, cameras=config.data.cameras,
-                                state_dim=10)
+    path = write_robomimic_hdf5(
+        root / "bench.hdf5", lengths=[length] * episodes, cameras=config.data.cameras, state_dim=10
+    )
     ingest_source(warehouse, IngestConfig(format="robomimic", path=str(path), dataset="bench"), progress=False)
     selection = select(warehouse, "bench", "all")
     reader = StepsReader(warehouse, "bench", config.data.obs_keys, config.data.cameras)
     started = time.perf_counter()
-    data = SequenceDataset(reader, selection.num_steps, config.data.seq_length, config.optim.batch_size,
-                           config.data.max_resident_steps)
+    data = SequenceDataset(
+        reader, selection.num_steps, config.data.seq_length, config.optim.batch_size, config.data.max_resident_steps
+    )
     batches, count = [], 0
     for batch in data.epoch(np.random.default_rng(0)):  # a whole epoch timed; only the batches used kept
         count += 1
@@ -98,18 +100,22 @@ def bench_training(root: Path, steps: int, warmup: int, episodes: int, length: i
         if i >= warmup:
             timed += time.perf_counter() - t
     batch_size = config.optim.batch_size
-    return {
-        "config": config_path.name,
-        "dataset_steps": data.num_samples,
-        "first_epoch_read_and_batch_s": round(data_s, 3),
-        "sampler_batches_per_s": round(count / data_s, 1),
-        "grad_steps": steps,
-        "grad_steps_per_s": round(steps / timed, 3),
-        "samples_per_s": round(steps * batch_size / timed, 1),
-        "sequence_steps_per_s": round(steps * batch_size * config.data.seq_length / timed, 1),
-        "parameters": sum(p.numel() for p in policy.parameters()),
-        "peak_rss_mb": round(peak_rss_mb(), 1),
-    }, policy, config
+    return (
+        {
+            "config": config_path.name,
+            "dataset_steps": data.num_samples,
+            "first_epoch_read_and_batch_s": round(data_s, 3),
+            "sampler_batches_per_s": round(count / data_s, 1),
+            "grad_steps": steps,
+            "grad_steps_per_s": round(steps / timed, 3),
+            "samples_per_s": round(steps * batch_size / timed, 1),
+            "sequence_steps_per_s": round(steps * batch_size * config.data.seq_length / timed, 1),
+            "parameters": sum(p.numel() for p in policy.parameters()),
+            "peak_rss_mb": round(peak_rss_mb(), 1),
+        },
+        policy,
+        config,
+    )
 
 
 def bench_rollout(policy: BCRNNGMM, config, steps: int) -> dict:
@@ -154,19 +160,27 @@ def main(argv: list[str] | None = None) -> int:
     add_baseline_argument(parser)
     args = parser.parse_args(argv)
     if args.baseline:
-        return compare(__file__, sys.argv[1:] if argv is None else argv, args.baseline, FIGURES,
-                       rounds=args.baseline_rounds, output="bench/out/train.json")
+        return compare(
+            __file__,
+            sys.argv[1:] if argv is None else argv,
+            args.baseline,
+            FIGURES,
+            rounds=args.baseline_rounds,
+            output="bench/out/train.json",
+        )
     if args.threads:
         torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
-        train, policy, config = bench_training(Path(tmp), args.steps, args.warmup, args.episodes, args.episode_length,
-                                               DEFAULT_CONFIG_PATH)
+        train, policy, config = bench_training(
+            Path(tmp), args.steps, args.warmup, args.episodes, args.episode_length, DEFAULT_CONFIG_PATH
+        )
     rollout = bench_rollout(policy, config, args.rollout_steps)
     report = {"torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "train": train, "rollout": rollout}
     if args.image_steps:
         with tempfile.TemporaryDirectory() as tmp:
-            report["train_image"] = bench_training(Path(tmp), args.image_steps, 1, args.episodes, args.episode_length,
-                                                   IMAGE_CONFIG)[0]
+            report["train_image"] = bench_training(
+                Path(tmp), args.image_steps, 1, args.episodes, args.episode_length, IMAGE_CONFIG
+            )[0]
     print(json.dumps(report, indent=2))
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "train.json").write_text(json.dumps(report, indent=2) + "\n")

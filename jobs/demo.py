@@ -52,8 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="generation worker processes, training runs at once")
     parser.add_argument("--warehouse", default=None)
     args = parser.parse_args(argv)
-    job = ExperimentJob(str(DEMO), PRESET, workers=args.workers, data=str(args.data), runs=str(args.runs),
-                        reports=str(args.reports))
+    job = ExperimentJob(
+        str(DEMO), PRESET, workers=args.workers, data=str(args.data), runs=str(args.runs), reports=str(args.reports)
+    )
     warehouse = Warehouse(args.warehouse)
     print(run_experiment(warehouse, job))
 

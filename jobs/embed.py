@@ -1,6 +1,6 @@
 """Batch embed job: the embedding cache for every run listed in a jobs config (default jobs/embed.toml).
 
-    .venv/bin/python jobs/embed.py [--config jobs/embed.toml] [--warehouse DIR] [--engine local|ray]
+.venv/bin/python jobs/embed.py [--config jobs/embed.toml] [--warehouse DIR] [--engine local|ray]
 """
 
 from __future__ import annotations
@@ -25,7 +25,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
     parser.add_argument("--warehouse", default=None)
-    parser.add_argument("--engine", choices=ENGINES, default=None, help="overrides every run's engine (`make embed ENGINE=ray`)")
+    parser.add_argument(
+        "--engine", choices=ENGINES, default=None, help="overrides every run's engine (`make embed ENGINE=ray`)"
+    )
     args = parser.parse_args(argv)
     configs, spec = load_entries(args.config, "run", EmbedConfig)
     if args.engine:

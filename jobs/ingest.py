@@ -1,6 +1,6 @@
 """Batch ingestion job: every source listed in a jobs config file (default jobs/ingest.toml).
 
-    .venv/bin/python jobs/ingest.py [--config jobs/ingest.toml] [--warehouse DIR]
+.venv/bin/python jobs/ingest.py [--config jobs/ingest.toml] [--warehouse DIR]
 """
 
 from __future__ import annotations

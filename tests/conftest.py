@@ -19,7 +19,11 @@ from zsbr.storage.warehouse import Warehouse
 # (zsbr built as a wheel, once per session), cached_template / cached_warehouse (ingested and
 # embedded with the tiny models, once per session; a private copy per test).
 pytest_plugins = [
-    "tests.fixtures.models", "tests.fixtures.ray_cluster", "tests.fixtures.disk", "tests.fixtures.wheel", "tests.fixtures.cached",
+    "tests.fixtures.models",
+    "tests.fixtures.ray_cluster",
+    "tests.fixtures.disk",
+    "tests.fixtures.wheel",
+    "tests.fixtures.cached",
 ]
 
 

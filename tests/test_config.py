@@ -28,7 +28,9 @@ class Outer:
 
 def test_sections_build_nested_dataclasses_and_unknown_keys_name_where(tmp_path):
     assert build(Outer, {"name": "a", "inner": {"size": 5}}, "x.toml") == Outer("a", Inner(5))
-    with pytest.raises(ZsbrError, match=r"^x.toml \[inner\]: unknown key\(s\) \['sise'\] \(expected some of \['size'\]\)$"):
+    with pytest.raises(
+        ZsbrError, match=r"^x.toml \[inner\]: unknown key\(s\) \['sise'\] \(expected some of \['size'\]\)$"
+    ):
         build(Outer, {"name": "a", "inner": {"sise": 5}}, "x.toml")
     with pytest.raises(ZsbrError, match=r"^x.toml \[inner\]: expected a table"):
         build(Outer, {"name": "a", "inner": 5}, "x.toml")

@@ -138,9 +138,7 @@ def _cycle_in(group: list[str], edges: dict[str, dict[str, int]]) -> list[str]:
 
 def _describe(cycle: list[str], edges: dict[str, dict[str, int]]) -> str:
     known = modules()
-    steps = [
-        f"{a} ({known[a][0].relative_to(ROOT)}:{edges[a][b]})" for a, b in zip(cycle, cycle[1:])
-    ]
+    steps = [f"{a} ({known[a][0].relative_to(ROOT)}:{edges[a][b]})" for a, b in zip(cycle, cycle[1:])]
     return " -> ".join([*steps, cycle[-1]])
 
 
@@ -151,8 +149,18 @@ def test_the_graph_sees_every_kind_of_import(tmp_path):
         "def later():\n    import zsbr.k\n    from zsbr.l import *\n"
     )
     assert sorted(imported_names(module, "zsbr.x.y")) == [
-        ("zsbr", 2), ("zsbr.a.b", 1), ("zsbr.c", 2), ("zsbr.d", 3), ("zsbr.d.e", 3), ("zsbr.d.f", 3),
-        ("zsbr.k", 7), ("zsbr.l", 8), ("zsbr.x.i", 5), ("zsbr.x.i.j", 5), ("zsbr.x.y", 4), ("zsbr.x.y.h", 4),
+        ("zsbr", 2),
+        ("zsbr.a.b", 1),
+        ("zsbr.c", 2),
+        ("zsbr.d", 3),
+        ("zsbr.d.e", 3),
+        ("zsbr.d.f", 3),
+        ("zsbr.k", 7),
+        ("zsbr.l", 8),
+        ("zsbr.x.i", 5),
+        ("zsbr.x.i.j", 5),
+        ("zsbr.x.y", 4),
+        ("zsbr.x.y.h", 4),
     ]
     assert cycles({"a": {"b": 1}, "b": {"c": 1}, "c": {"a": 1, "d": 1}, "d": {}}) == [["a", "b", "c", "a"]]
     assert cycles({"a": {"b": 1}, "b": {}}) == []
@@ -169,7 +177,8 @@ def test_the_storage_layer_imports_nothing_above_it():
     edges = graph()
     upward = [
         f"{name} imports {target} ({modules()[name][0].relative_to(ROOT)}:{line})"
-        for name, targets in sorted(edges.items()) if name == STORAGE or name.startswith(STORAGE + ".")
+        for name, targets in sorted(edges.items())
+        if name == STORAGE or name.startswith(STORAGE + ".")
         for target, line in sorted(targets.items())
         if target != PACKAGE and not any(target == ok or target.startswith(ok + ".") for ok in STORAGE_MAY_IMPORT)
     ]

@@ -31,7 +31,12 @@ def test_wheel_holds_the_shipped_files_and_every_package(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
     shipped = {n.removeprefix("zsbr/_shipped/") for n in names if n.startswith("zsbr/_shipped/")}
     assert shipped == shipped_files()  # and nothing else of the repository root
-    assert {"sql/sources/episodes.sql", "schemas/boxes.json", "jobs/tasks.toml", "jobs/train/bc_rnn_gmm.toml"} <= shipped
+    assert {
+        "sql/sources/episodes.sql",
+        "schemas/boxes.json",
+        "jobs/tasks.toml",
+        "jobs/train/bc_rnn_gmm.toml",
+    } <= shipped
     # pyproject.toml lists the packages by hand: every module of the source tree must be in the wheel
     modules = {p.relative_to(REPO).as_posix() for p in (REPO / "zsbr").rglob("*.py")}
     assert modules - names == set()
@@ -41,10 +46,16 @@ def test_installed_wheel_runs_the_pipeline_outside_the_repository(wheel, tmp_pat
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", venv], check=True)
     python = venv / "bin" / "python"
-    run([sys.executable, "-m", "pip", "--python", python, "install", "--no-deps", "-q", wheel], cwd=tmp_path,
-        env=user_env())
-    purelib = Path(run([python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                       cwd=tmp_path, env=user_env()).stdout.strip())
+    run(
+        [sys.executable, "-m", "pip", "--python", python, "install", "--no-deps", "-q", wheel],
+        cwd=tmp_path,
+        env=user_env(),
+    )
+    purelib = Path(
+        run(
+            [python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], cwd=tmp_path, env=user_env()
+        ).stdout.strip()
+    )
     # this venv's dependencies, as plain path entries: the .pth files there (the editable
     # finder of this checkout's zsbr among them) are not processed
     (purelib / "zz_test_dependencies.pth").write_text("\n".join(site.getsitepackages()) + "\n")
@@ -54,12 +65,22 @@ def test_installed_wheel_runs_the_pipeline_outside_the_repository(wheel, tmp_pat
     env = user_env()
     env["MUJOCO_GL"] = "egl"
     # the installed zsbr is imported, not this checkout's, and its modules read the installed files
-    probe = ("import zsbr, zsbr.catalog, zsbr.storage.db, zsbr.storage.schemas, zsbr.train.config as train; print(zsbr.__file__); "
-             "print(zsbr.storage.db.SQL_DIR, zsbr.storage.schemas.SCHEMA_DIR, zsbr.catalog.CATALOG_PATH, train.DEFAULT_CONFIG_PATH)")
+    probe = (
+        "import zsbr, zsbr.catalog, zsbr.storage.db, zsbr.storage.schemas, zsbr.train.config as train; print(zsbr.__file__); "
+        "print(zsbr.storage.db.SQL_DIR, zsbr.storage.schemas.SCHEMA_DIR, zsbr.catalog.CATALOG_PATH, train.DEFAULT_CONFIG_PATH)"
+    )
     paths = run([python, "-c", probe], cwd=work, env=env).stdout.split()
     shipped = purelib / "zsbr" / "_shipped"
-    assert paths == [str(p) for p in (purelib / "zsbr" / "__init__.py", shipped / "sql", shipped / "schemas",
-                                      shipped / "jobs" / "tasks.toml", shipped / "jobs" / "train" / "bc_rnn_gmm.toml")]
+    assert paths == [
+        str(p)
+        for p in (
+            purelib / "zsbr" / "__init__.py",
+            shipped / "sql",
+            shipped / "schemas",
+            shipped / "jobs" / "tasks.toml",
+            shipped / "jobs" / "train" / "bc_rnn_gmm.toml",
+        )
+    ]
     assert all(Path(p).exists() for p in paths)
 
     zsbr = venv / "bin" / "zsbr"

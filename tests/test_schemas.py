@@ -24,8 +24,13 @@ def test_conform_orders_and_casts_columns_and_keeps_allowed_extras():
         {
             "obs_eef": pa.array([[1.0, 2.0]], pa.list_(pa.float64())),
             "camera": ["agentview"],
-            "dataset": ["d"], "episode_id": ["e"], "step_index": pa.array([3], pa.int64()),
-            "image": [b"x"], "image_format": ["png"], "height": [2], "width": [2],
+            "dataset": ["d"],
+            "episode_id": ["e"],
+            "step_index": pa.array([3], pa.int64()),
+            "image": [b"x"],
+            "image_format": ["png"],
+            "height": [2],
+            "width": [2],
         }
     )
     with pytest.raises(ZsbrError, match=r"frames: column\(s\) \['obs_eef'\] are not in schemas/frames.json"):

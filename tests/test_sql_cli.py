@@ -19,8 +19,14 @@ def cached(ingested, tiny_config):
 
 @pytest.mark.parametrize(
     "statement",
-    ["DROP TABLE boxes", "DELETE FROM prompts", "INSERT INTO tasks SELECT * FROM tasks", "CREATE TABLE t (a INT)",
-     "UPDATE retrievals SET margin = 0", "SELECT 1; DROP TABLE crops"],
+    [
+        "DROP TABLE boxes",
+        "DELETE FROM prompts",
+        "INSERT INTO tasks SELECT * FROM tasks",
+        "CREATE TABLE t (a INT)",
+        "UPDATE retrievals SET margin = 0",
+        "SELECT 1; DROP TABLE crops",
+    ],
 )
 def test_without_write_every_change_is_refused_in_one_line(cached, statement, capsys):
     before = rows(cached, CACHE_COUNTS)

@@ -30,5 +30,5 @@ def test_no_file_reads_an_object_loaded_after_it():
     names = [path.stem for path in db.sql_files()]
     for index, path in enumerate(db.sql_files()):
         body = re.sub(r"--.*", "", path.read_text())
-        later = [name for name in names[index + 1:] if re.search(rf"\b{name}\b", body)]
+        later = [name for name in names[index + 1 :] if re.search(rf"\b{name}\b", body)]
         assert not later, f"{path.name} reads {later}, loaded after it"

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 def register(subparsers, common) -> None:
     parser = subparsers.add_parser(
-        "check", parents=[common],
+        "check",
+        parents=[common],
         help="verify a warehouse's files (sources, database, vector files) and print how to repair damage",
     )
     parser.add_argument(
-        "--quick", action="store_true",
+        "--quick",
+        action="store_true",
         help="read the Parquet footers and row counts only, not every page, and count the database's rows without reading them",
     )
     parser.set_defaults(func=run)

@@ -38,8 +38,11 @@ def entry_point(prog: str):
                     print(f"{prog}: error: {fault}", file=sys.stderr)
                     return 2
                 traceback.print_exc()
-                print(f"{prog}: internal error: a bug in zsbr, not a problem with your input or files; "
-                      "please report it with the traceback above", file=sys.stderr)
+                print(
+                    f"{prog}: internal error: a bug in zsbr, not a problem with your input or files; "
+                    "please report it with the traceback above",
+                    file=sys.stderr,
+                )
                 return 1
 
         return run

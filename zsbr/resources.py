@@ -29,8 +29,9 @@ def root() -> Path:
     for candidate in candidates:
         if (candidate / "sql").is_dir() and (candidate / "schemas").is_dir():
             return candidate
-    raise ZsbrError(f"zsbr's shipped files (sql/, schemas/) are in none of {[str(c) for c in candidates]}: "
-                    "reinstall zsbr")
+    raise ZsbrError(
+        f"zsbr's shipped files (sql/, schemas/) are in none of {[str(c) for c in candidates]}: reinstall zsbr"
+    )
 
 
 def sql_dir() -> Path:

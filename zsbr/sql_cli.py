@@ -33,7 +33,8 @@ def register(subparsers, common) -> None:
     parser.add_argument("--max-rows", type=int, default=100, help="rows shown in table format")
     parser.add_argument("--write", action="store_true", help="allow statements that change the warehouse")
     parser.add_argument(
-        "--allow-cache-loss", action="store_true",
+        "--allow-cache-loss",
+        action="store_true",
         help=f"with --write: allow dropping, emptying or altering {', '.join(PROTECTED_TABLES)}",
     )
     parser.set_defaults(func=run)
@@ -47,7 +48,9 @@ def run(args) -> int:
     if not args.write:
         writing = sorted({s.type.name for s in statements if s.type in WRITING})
         if writing:
-            raise ZsbrError(f"zsbr sql is read-only and this query writes ({', '.join(writing)}): add --write to change the warehouse")
+            raise ZsbrError(
+                f"zsbr sql is read-only and this query writes ({', '.join(writing)}): add --write to change the warehouse"
+            )
         with db.read(warehouse) as con:
             return _show(_query(con, args.query), args)
     if any(s.type == duckdb.StatementType.TRANSACTION for s in statements):
@@ -89,11 +92,17 @@ def _query(con, query: str):
 
 def _protected_state(con) -> dict[str, tuple]:
     """(row count, columns) of each protected table that exists."""
-    present = {r[0] for r in con.execute("SELECT table_name FROM duckdb_tables() WHERE schema_name = 'main'").fetchall()}
+    present = {
+        r[0] for r in con.execute("SELECT table_name FROM duckdb_tables() WHERE schema_name = 'main'").fetchall()
+    }
     return {
         table: (
             con.execute(f'SELECT count(*) FROM "{table}"').fetchall()[0][0],
-            tuple(con.execute("SELECT column_name, data_type FROM duckdb_columns() WHERE table_name = ?", [table]).fetchall()),
+            tuple(
+                con.execute(
+                    "SELECT column_name, data_type FROM duckdb_columns() WHERE table_name = ?", [table]
+                ).fetchall()
+            ),
         )
         for table in PROTECTED_TABLES
         if table in present
@@ -114,7 +123,9 @@ def _losses(before: dict, after: dict) -> list[str]:
 
 def _updates(statements) -> list[str]:
     """UPDATEs of a protected table (they keep its rows and columns but change cached values)."""
-    targets = [m.group(1) for s in statements if s.type == duckdb.StatementType.UPDATE and (m := _UPDATED_TABLE.match(s.query))]
+    targets = [
+        m.group(1) for s in statements if s.type == duckdb.StatementType.UPDATE and (m := _UPDATED_TABLE.match(s.query))
+    ]
     return [f"update rows of {t}" for t in targets if t.lower() in PROTECTED_TABLES]
 
 

@@ -50,8 +50,11 @@ def clone(tmp_path) -> Path:
     probe.write_text(PROBE.format(marker="A", more=""))
     git(repo, "add", "bench/probe.py")
     git(repo, "commit", "--quiet", "-m", "probe A")
-    probe.write_text(PROBE.format(marker="B", more='parser.add_argument("--extra")\n'
-                                                    'parser.add_argument("--flag", action="store_true")\n'))
+    probe.write_text(
+        PROBE.format(
+            marker="B", more='parser.add_argument("--extra")\nparser.add_argument("--flag", action="store_true")\n'
+        )
+    )
     git(repo, "commit", "--quiet", "-am", "probe B")
     return repo
 
@@ -80,8 +83,9 @@ def test_a_baseline_runs_its_own_script_and_zsbr_in_a_worktree(clone, tmp_path):
     assert head["zsbr_file"] == head["result"]["zsbr_file"] == str(clone / "zsbr" / "__init__.py")
     assert not head["dirty"]
 
-    again = baseline.run_baseline(sha_a[:8], str(clone / "bench" / "probe.py"), ["--n", "6"], repo=clone,
-                                  worktrees=worktrees, echo=False)  # the worktree is reused
+    again = baseline.run_baseline(
+        sha_a[:8], str(clone / "bench" / "probe.py"), ["--n", "6"], repo=clone, worktrees=worktrees, echo=False
+    )  # the worktree is reused
     assert again["root"] == str(tree) and again["result"]["n"] == 6
 
     table = baseline.side_by_side([head, run], [("n", lambda r: r["n"], "{:d}"), ("missing", lambda r: r["x"], "{}")])
@@ -92,15 +96,25 @@ def test_a_baseline_runs_its_own_script_and_zsbr_in_a_worktree(clone, tmp_path):
 
 
 def test_compare_runs_head_then_the_baseline_and_prints_the_table(clone, tmp_path, capsys):
-    code = baseline.compare(clone / "bench" / "probe.py", ["--n", "2", "--baseline", "HEAD~1"], ["HEAD~1"],
-                            [("n", lambda r: r["n"], "{:d}")], repo=clone, worktrees=tmp_path / "worktrees")
+    code = baseline.compare(
+        clone / "bench" / "probe.py",
+        ["--n", "2", "--baseline", "HEAD~1"],
+        ["HEAD~1"],
+        [("n", lambda r: r["n"], "{:d}")],
+        repo=clone,
+        worktrees=tmp_path / "worktrees",
+    )
     out = capsys.readouterr().out
     assert code == 0 and out.index("probe B 2") < out.index("probe A 2")  # HEAD's own output first
     assert out.splitlines()[-2].split() == ["n", "2", "2", "1.000"]
     saved = json.loads((clone / "bench" / "out" / "probe_baseline.json").read_text())
     assert saved["order"] == ["HEAD", "HEAD~1"] and [r["result"]["marker"] for r in saved["runs"]] == ["B", "A"]
-    assert baseline.compare(clone / "bench" / "probe.py", [], ["no-such-rev"], [], repo=clone,
-                            worktrees=tmp_path / "worktrees") == 2
+    assert (
+        baseline.compare(
+            clone / "bench" / "probe.py", [], ["no-such-rev"], [], repo=clone, worktrees=tmp_path / "worktrees"
+        )
+        == 2
+    )
 
 
 def test_a_revision_without_the_script_is_an_error(clone, tmp_path):
@@ -114,18 +128,32 @@ def test_argv_for_an_older_script(tmp_path):
     new.write_text(old.read_text() + 'p.add_argument("--size")\np.add_argument("--fast", action="store_true")\n')
     argv = ["--frames", "4", "--size", "tiny", "--keep", "--fast", "--size=base", "--baseline=abc"]
     assert baseline.adapt_argv(baseline.strip_baseline(argv), new, old) == (
-        ["--frames", "4", "--keep"], ["--size", "tiny", "--fast", "--size=base"])
+        ["--frames", "4", "--keep"],
+        ["--size", "tiny", "--fast", "--size=base"],
+    )
 
 
 def test_rounds_alternate_the_order_and_the_table_takes_medians():
     assert baseline.order(["a", "b"], rounds=3) == ["HEAD", "a", "b", "b", "a", "HEAD", "HEAD", "a", "b"]
 
     def run(label, n):
-        return {"label": label, "sha": "0" * 40, "subject": "s", "started_at": "t0", "ended_at": "t1", "seconds": 1.0,
-                "load_start": [1, 1, 1], "load_end": [2, 2, 2], "returncode": 0, "zsbr_file": "z", "result": {"n": n}}
+        return {
+            "label": label,
+            "sha": "0" * 40,
+            "subject": "s",
+            "started_at": "t0",
+            "ended_at": "t1",
+            "seconds": 1.0,
+            "load_start": [1, 1, 1],
+            "load_end": [2, 2, 2],
+            "returncode": 0,
+            "zsbr_file": "z",
+            "result": {"n": n},
+        }
 
-    table = baseline.side_by_side([[run("HEAD", 2.0), run("HEAD", 4.0)], [run("a", 1.0), run("a", 2.0)]],
-                                  [("n", lambda r: r["n"], "{:.1f}")])
+    table = baseline.side_by_side(
+        [[run("HEAD", 2.0), run("HEAD", 4.0)], [run("a", 1.0), run("a", 2.0)]], [("n", lambda r: r["n"], "{:.1f}")]
+    )
     assert "(median of 2 runs)" in table and table.splitlines()[-1].split() == ["n", "3.0", "1.5", "2.000"]
 
 
@@ -140,8 +168,15 @@ def test_the_embed_bench_at_an_older_commit(tmp_path):
     """The real bench/embed.py at 9b09bd4 (zsbr/db.py at the top, before zsbr/storage/), tiny models."""
     worktrees = tmp_path / "worktrees"
     try:
-        run = baseline.run_baseline("9b09bd4", "bench/embed.py", ["--size", "tiny", "--frames", "2", "--dtypes", "fp32"],
-                                    worktrees=worktrees, output="bench/out/embed.json", echo=False, timeout=300)
+        run = baseline.run_baseline(
+            "9b09bd4",
+            "bench/embed.py",
+            ["--size", "tiny", "--frames", "2", "--dtypes", "fp32"],
+            worktrees=worktrees,
+            output="bench/out/embed.json",
+            echo=False,
+            timeout=300,
+        )
     finally:
         for tree in worktrees.glob("*"):
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)

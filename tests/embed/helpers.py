@@ -18,7 +18,8 @@ def cache_rows(warehouse, sql, table="boxes") -> dict:
     with db.read(warehouse) as con:
         result = con.sql(sql).to_arrow_table()
         columns = {
-            name: result[name].to_pylist() if pa.types.is_list(result.schema.field(name).type)
+            name: result[name].to_pylist()
+            if pa.types.is_list(result.schema.field(name).type)
             else result[name].to_numpy(zero_copy_only=False)
             for name in result.column_names
         }

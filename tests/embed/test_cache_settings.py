@@ -113,7 +113,10 @@ def test_a_larger_top_k_and_k_crop_crop_the_cached_and_the_new_boxes(ingested, t
 
 
 def test_a_top_k_above_the_patch_count_is_a_no_op_when_rerun(ingested, tiny_config, counter):
-    assert run_embed(ingested, tiny_config(top_k=64), builder=counter, progress=False).counts["boxes"] == NUM_FRAMES * PATCHES
+    assert (
+        run_embed(ingested, tiny_config(top_k=64), builder=counter, progress=False).counts["boxes"]
+        == NUM_FRAMES * PATCHES
+    )
     again = run_embed(ingested, tiny_config(top_k=64), builder=counter, progress=False)
     assert again.count_planned == 0 and counter.builds == [True]
 
@@ -143,7 +146,7 @@ def test_other_ranking_prompts_are_refused_before_anything_changes(ingested, tin
     assert new.counts["boxes"] == NUM_FRAMES * 32 and new.extended == {}
 
     # The way out the message names: drop these boxes, then the new ranking computes them afresh.
-    command = shlex.split(message[message.index("zsbr sql --write"):])
+    command = shlex.split(message[message.index("zsbr sql --write") :])
     assert main([*command[1:], "--warehouse", str(ingested.root)]) == 0
     capsys.readouterr()
     redone = run_embed(ingested, tiny_config(top_k=32), progress=False)
@@ -151,14 +154,18 @@ def test_other_ranking_prompts_are_refused_before_anything_changes(ingested, tin
 
 
 def test_an_unrecorded_ranking_is_checked_frame_by_frame(ingested, tiny_config, tiny_models, monkeypatch, fresh):
-    k = _top_k_where_rankings_disagree(ingested, tiny_models["owlvit"], catalog.detection_prompts_for_ranking(), OTHER_PROMPTS)
+    k = _top_k_where_rankings_disagree(
+        ingested, tiny_models["owlvit"], catalog.detection_prompts_for_ranking(), OTHER_PROMPTS
+    )
     run_embed(ingested, tiny_config(top_k=k, k_crop=1), progress=False)
     with db.write(ingested) as con:  # boxes from before rankings were recorded
         con.execute("DELETE FROM embed_runs")
     before = rows(ingested, CACHE["boxes"])
     with monkeypatch.context() as patched:
         patched.setattr(catalog, "detection_prompts_for_ranking", lambda: OTHER_PROMPTS)
-        with pytest.raises(ZsbrError, match=f"its {k} cached boxes of .* are not the best ones under this run's ranking"):
+        with pytest.raises(
+            ZsbrError, match=f"its {k} cached boxes of .* are not the best ones under this run's ranking"
+        ):
             run_embed(ingested, tiny_config(all_patches=True, k_crop=1, batch_size=NUM_FRAMES), progress=False)
     assert rows(ingested, CACHE["boxes"]) == before
     assert rows(ingested, "SELECT status, ranking FROM embed_runs") == [("failed", "prompts:" + _hash(OTHER_PROMPTS))]
@@ -208,10 +215,59 @@ def test_each_run_is_recorded_and_models_list_shows_the_settings(ingested, tiny_
     prompts = catalog.detection_prompts_for_ranking()
     v1 = ("prompts:" + _hash(prompts), prompts, "done")
     assert recorded == [
-        (16, 4, False, 16, "last", *v1, NUM_FRAMES, NUM_FRAMES, NUM_FRAMES, 0, NUM_FRAMES * 16, NUM_FRAMES * 4, NUM_FRAMES, True, __version__),
-        (32, 4, False, 32, "last", *v1, NUM_FRAMES, NUM_FRAMES, NUM_FRAMES, NUM_FRAMES, NUM_FRAMES * 16, 0, 0, True, __version__),
-        (2, 1, False, 2, "all", "objectness", None, "done", sum(LENGTHS), sum(LENGTHS), sum(LENGTHS), 0,
-         sum(LENGTHS) * 2, sum(LENGTHS), sum(LENGTHS) - NUM_FRAMES, True, __version__),
+        (
+            16,
+            4,
+            False,
+            16,
+            "last",
+            *v1,
+            NUM_FRAMES,
+            NUM_FRAMES,
+            NUM_FRAMES,
+            0,
+            NUM_FRAMES * 16,
+            NUM_FRAMES * 4,
+            NUM_FRAMES,
+            True,
+            __version__,
+        ),
+        (
+            32,
+            4,
+            False,
+            32,
+            "last",
+            *v1,
+            NUM_FRAMES,
+            NUM_FRAMES,
+            NUM_FRAMES,
+            NUM_FRAMES,
+            NUM_FRAMES * 16,
+            0,
+            0,
+            True,
+            __version__,
+        ),
+        (
+            2,
+            1,
+            False,
+            2,
+            "all",
+            "objectness",
+            None,
+            "done",
+            sum(LENGTHS),
+            sum(LENGTHS),
+            sum(LENGTHS),
+            0,
+            sum(LENGTHS) * 2,
+            sum(LENGTHS),
+            sum(LENGTHS) - NUM_FRAMES,
+            True,
+            __version__,
+        ),
     ]
     assert rows(ingested, "SELECT count(*) FROM embed_runs WHERE run_id = ?", [first.run_id]) == [(1,)]
 

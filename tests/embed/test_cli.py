@@ -67,8 +67,10 @@ def test_the_job_hashes_each_model_once(ingested, tiny_models, tmp_path, capsys)
     from zsbr.models import loading
 
     config = tmp_path / "embed.toml"
-    config.write_text(f'[[run]]\ndataset = "demo"\ndetector = "{tiny_models["owlvit"]}"\nclip = "{tiny_models["clip"]}"\n'
-                      'top_k = 2\nk_crop = 1\n')
+    config.write_text(
+        f'[[run]]\ndataset = "demo"\ndetector = "{tiny_models["owlvit"]}"\nclip = "{tiny_models["clip"]}"\n'
+        "top_k = 2\nk_crop = 1\n"
+    )
     loading._hash_files.cache_clear()
     assert load_job().main(["--config", str(config), "--warehouse", str(ingested.root)]) == 0
     assert "3 computed" in capsys.readouterr().out

@@ -24,8 +24,16 @@ def requests_for(summary, wanted: list[tuple[str, int]]) -> pa.Table:
     last = {f"demo_{i}": n - 1 for i, n in enumerate(LENGTHS)}
     return pa.Table.from_pylist(
         [
-            dict(task="t", dataset="demo", episode_id=e, step_index=last[e], camera="agentview",
-                 detector_key=summary.detector_key, rank=r, clip_key=summary.clip_key)
+            dict(
+                task="t",
+                dataset="demo",
+                episode_id=e,
+                step_index=last[e],
+                camera="agentview",
+                detector_key=summary.detector_key,
+                rank=r,
+                clip_key=summary.clip_key,
+            )
             for e, r in wanted
         ]
     )
@@ -61,8 +69,13 @@ def test_cli_fills_what_task_missing_crops_reports(ingested, tiny_models, capsys
     models = ["--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"]]
     assert main(["embed", *base, "--dataset", "demo", *models, "--k-crop", "1"]) == 0
     task = Task(
-        name="t", detect_prompts=("a wooden peg",), success_prompts=("a nut on a peg",), failure_prompts=("a peg",),
-        detector=tiny_models["owlvit"], clip=tiny_models["clip"], threshold=0.0,
+        name="t",
+        detect_prompts=("a wooden peg",),
+        success_prompts=("a nut on a peg",),
+        failure_prompts=("a peg",),
+        detector=tiny_models["owlvit"],
+        clip=tiny_models["clip"],
+        threshold=0.0,
     )
     con = db.connect(ingested)
     try:

@@ -73,8 +73,9 @@ def test_owlvit_ranks_by_the_best_catalog_logit(ingested, tiny_config, tiny_mode
 def test_owlv2_ranks_by_objectness_and_all_patches_keeps_every_patch(ingested, tiny_config, tiny_models):
     summary = run_embed(ingested, tiny_config(detector=tiny_models["owlv2"], all_patches=True), progress=False)
     assert summary.counts["boxes"] == NUM_FRAMES * 36  # 96 px / 16 px patches
-    for (objectness, patches) in rows(
-        ingested, "SELECT list(objectness ORDER BY rank), list(patch_index ORDER BY rank) FROM boxes GROUP BY episode_id"
+    for objectness, patches in rows(
+        ingested,
+        "SELECT list(objectness ORDER BY rank), list(patch_index ORDER BY rank) FROM boxes GROUP BY episode_id",
     ):
         assert objectness == sorted(objectness, reverse=True)
         assert sorted(patches) == list(range(36))

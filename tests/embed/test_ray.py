@@ -35,7 +35,9 @@ def test_two_actors_write_the_local_engines_rows(ray_cluster, tiny_config, tmp_p
     summary = run_embed(on_ray, ray_config(tiny_config, frames="stride:2", batch_size=2), progress=False)
     run_embed(local, tiny_config(frames="stride:2", batch_size=2), progress=False)
     assert summary.count_planned == STRIDE_2 and summary.counts["frame_embeds"] == STRIDE_2
-    assert summary.engine == "ray" and summary.engine_report.count_workers == 2 and "2 workers" in summary.engine_lines[0]
+    assert (
+        summary.engine == "ray" and summary.engine_report.count_workers == 2 and "2 workers" in summary.engine_lines[0]
+    )
     assert sum(s.count_frames for s in summary.engine_report.workers.values()) == STRIDE_2
     assert "dtype    fp32" in str(summary)
     assert_same_cache(on_ray, local)

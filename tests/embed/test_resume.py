@@ -18,13 +18,26 @@ CACHE = {t: f"SELECT * FROM {t} ORDER BY ALL" for t in ("boxes", "crops", "frame
 
 def embed_command(warehouse, tiny_models) -> list[str]:
     return zsbr_command(
-        "embed", "--warehouse", str(warehouse.root), "--dataset", "demo", "--frames", "stride:2", "--batch-size", "1",
-        "--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"],
+        "embed",
+        "--warehouse",
+        str(warehouse.root),
+        "--dataset",
+        "demo",
+        "--frames",
+        "stride:2",
+        "--batch-size",
+        "1",
+        "--detector",
+        tiny_models["owlvit"],
+        "--clip",
+        tiny_models["clip"],
     )
 
 
 @pytest.mark.slow
-def test_kill_9_then_rerun_loses_and_duplicates_nothing(ingested, tiny_models, tmp_path, warehouse_factory, tiny_config):
+def test_kill_9_then_rerun_loses_and_duplicates_nothing(
+    ingested, tiny_models, tmp_path, warehouse_factory, tiny_config
+):
     total = sum(len({*range(0, n, 2), n - 1}) for n in LENGTHS)
     process = subprocess.Popen(embed_command(ingested, tiny_models), stderr=subprocess.PIPE, stdout=subprocess.DEVNULL)
     try:

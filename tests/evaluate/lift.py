@@ -19,8 +19,9 @@ def lift_env_args() -> dict:
     return env_args(SimTask("lift", "Lift", policy="random"))
 
 
-def write_lift_hdf5(path: Path, episodes: int = 3, steps: int = 12, seed: int = 0,
-                    cameras: tuple[str, ...] = (), image_size: int = 32) -> Path:
+def write_lift_hdf5(
+    path: Path, episodes: int = 3, steps: int = 12, seed: int = 0, cameras: tuple[str, ...] = (), image_size: int = 32
+) -> Path:
     """With `cameras`, every step also stores obs/<camera>_image rendered upright at image_size."""
     from zsbr.evaluate.env import make_env, observation
     from zsbr.sim.episode import reseed
@@ -47,7 +48,12 @@ def write_lift_hdf5(path: Path, episodes: int = 3, steps: int = 12, seed: int = 
             raw, _, _, _ = env.step(action)
         dones = np.zeros(steps, dtype=np.int64)
         dones[-1] = 1
-        datasets = {"states": np.array(states), "actions": np.array(actions), "rewards": np.zeros(steps), "dones": dones}
+        datasets = {
+            "states": np.array(states),
+            "actions": np.array(actions),
+            "rewards": np.zeros(steps),
+            "dones": dones,
+        }
         datasets.update((f"obs/{k}", np.array(v)) for k, v in obs.items())
         demos[f"demo_{i}"] = (attrs, datasets)
     env.close()

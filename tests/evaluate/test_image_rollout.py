@@ -63,7 +63,9 @@ def test_the_agent_refuses_frames_of_another_size(image_run):
     _, run = image_run
     agent = Agent(checkpoint.load(run / run_dir.CHECKPOINT_DIR / run_dir.LAST_CHECKPOINT))
     obs = {"robot0_eef_pos": np.zeros(3, np.float32), "agentview_image": np.zeros((SIZE * 2, SIZE * 2, 3), np.uint8)}
-    with pytest.raises(ZsbrError, match=r"camera 'agentview' has shape \(48, 48, 3\); the policy was trained on \(24, 24, 3\)"):
+    with pytest.raises(
+        ZsbrError, match=r"camera 'agentview' has shape \(48, 48, 3\); the policy was trained on \(24, 24, 3\)"
+    ):
         agent.act(obs)
     obs["agentview_image"] = np.zeros((SIZE, SIZE, 3), np.uint8)
     assert agent.act(obs).shape == (7,)

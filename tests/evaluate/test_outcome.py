@@ -39,4 +39,6 @@ def test_the_scripted_outcomes_are_told_apart(task, at_rest, succeeded, failed, 
 def test_an_env_without_outcomes_counts_none():
     assert outcome_counts([{"outcome": None}, {"outcome": None}]) is None
     assert outcome_counts([{"outcome": "round_peg"}, {"outcome": "square_peg"}, {"outcome": "round_peg"}]) == {
-        "round_peg": 2, "square_peg": 1}
+        "round_peg": 2,
+        "square_peg": 1,
+    }

@@ -32,8 +32,8 @@ task = "can_pick"
 tasks = ["can_pick", "nut_assembly"]
 
 [models.tiny]
-detector = "{tiny_models['owlvit']}"
-clip = "{tiny_models['clip']}"
+detector = "{tiny_models["owlvit"]}"
+clip = "{tiny_models["clip"]}"
 threshold = 0.0
 
 [tables.t]
@@ -62,19 +62,22 @@ def _hand_count(con, task: str, dataset: str, own_task: str | None) -> tuple[int
     pairs = con.execute(
         "SELECT r.retrieved, e.success_label, e.task FROM retrievals r JOIN episodes e USING (dataset, episode_id) "
         "WHERE r.task = $task AND r.dataset = $dataset AND e.success_label IS NOT NULL",
-        {"task": task, "dataset": dataset}).fetchall()
+        {"task": task, "dataset": dataset},
+    ).fetchall()
     return sum(r == (s and (own_task is None or t == own_task)) for r, s, t in pairs), len(pairs)
 
 
 def test_accuracy_is_the_views_and_a_mixed_dataset_counts_only_the_group_tasks_successes(
-        warehouse, tmp_path, tiny_models, monkeypatch):
+    warehouse, tmp_path, tiny_models, monkeypatch
+):
     monkeypatch.chdir(tmp_path)
     plan = Plan(load(_experiment(tmp_path / "acc.toml", tiny_models), "p"), tmp_path / "data", tmp_path / "runs")
     single, mixed = plan.instance("can_pick", 0), plan.instance("mixed", 0)
     ingest_file(warehouse, _file(tmp_path / "can.hdf5", "can_pick", 0), single.name)
     ingest_file(warehouse, _file(tmp_path / "mix_can.hdf5", "can_pick", 1), mixed.name, episode_prefix="can_pick_")
-    ingest_file(warehouse, _file(tmp_path / "mix_nut.hdf5", "nut_assembly", 2), mixed.name,
-                episode_prefix="nut_assembly_")
+    ingest_file(
+        warehouse, _file(tmp_path / "mix_nut.hdf5", "nut_assembly", 2), mixed.name, episode_prefix="nut_assembly_"
+    )
     model = plan.experiment.models["tiny"]
     for cell, instance in plan.retrievals():
         stages.embed(warehouse, instance, model, plan.experiment.camera, progress=False)
@@ -83,10 +86,14 @@ def test_accuracy_is_the_views_and_a_mixed_dataset_counts_only_the_group_tasks_s
     results = {c.group: c.accuracy for c in collect(warehouse, plan).cells}
     task = plan.retrieval_task(plan.cells[0])
     with db.read(warehouse) as con:
-        view = {dataset: con.execute("SELECT count_correct, count_labelled, accuracy FROM task_retrieval_metrics "
-                                     "WHERE task = $task AND dataset = $dataset",
-                                     {"task": task, "dataset": dataset}).fetchall()[0]
-                for dataset in (single.name, mixed.name)}
+        view = {
+            dataset: con.execute(
+                "SELECT count_correct, count_labelled, accuracy FROM task_retrieval_metrics "
+                "WHERE task = $task AND dataset = $dataset",
+                {"task": task, "dataset": dataset},
+            ).fetchall()[0]
+            for dataset in (single.name, mixed.name)
+        }
         own = _hand_count(con, task, mixed.name, "can_pick")
         plain = _hand_count(con, task, mixed.name, None)
 

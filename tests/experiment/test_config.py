@@ -33,13 +33,19 @@ def _variant(tmp_path: Path, old: str, new: str) -> Path:
 
 BAD = {
     "unknown table key": ('title = "Table 2:', 'colour = "red"\ntitle = "Table 2:', "unknown key"),
-    "undefined dataset": ('groups = ["nut_assembly", "can_pick", "office"]', 'groups = ["nut_assembly", "pick_can"]',
-                          "dataset 'pick_can' is not defined"),
+    "undefined dataset": (
+        'groups = ["nut_assembly", "can_pick", "office"]',
+        'groups = ["nut_assembly", "pick_can"]',
+        "dataset 'pick_can' is not defined",
+    ),
     "undefined models": ('models = "owlv2" }', 'models = "owlv3" }', "models 'owlv3' is not a [models] pair"),
     "unknown method": ('method = "all"', 'method = "everything"', "method 'everything'"),
     "paper figure for an unknown group": ("office = 0.50 }", "offices = 0.50 }", "unknown group"),
-    "preset without a dataset's size": ("episodes = { can_pick = 2, nut_assembly = 2, office = 2, mixed = 1 }",
-                                        "episodes = { can_pick = 2 }", "gives no size"),
+    "preset without a dataset's size": (
+        "episodes = { can_pick = 2, nut_assembly = 2, office = 2, mixed = 1 }",
+        "episodes = { can_pick = 2 }",
+        "gives no size",
+    ),
     "task not in a mixed dataset": ('task = "can_pick" }]', 'task = "lift" }]', "is not one of dataset 'mixed'"),
 }
 
@@ -48,8 +54,22 @@ BAD = {
 def test_bad_file_is_one_line_and_exit_2(tmp_path, capsys, case):
     old, new, message = BAD[case]
     path = _variant(tmp_path, old, new)
-    code = main(["experiment", str(path), "--preset", "smoke", "--warehouse", str(tmp_path / "wh"),
-                 "--data", str(tmp_path / "data"), "--runs", str(tmp_path / "runs"), "--reports", str(tmp_path / "reports")])
+    code = main(
+        [
+            "experiment",
+            str(path),
+            "--preset",
+            "smoke",
+            "--warehouse",
+            str(tmp_path / "wh"),
+            "--data",
+            str(tmp_path / "data"),
+            "--runs",
+            str(tmp_path / "runs"),
+            "--reports",
+            str(tmp_path / "reports"),
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 2
     assert message in err and len(err.strip().splitlines()) == 1, err
@@ -69,4 +89,7 @@ def test_unknown_preset_and_cell(tmp_path, capsys):
 
 def test_list_prints_the_cells(capsys):
     assert main(["experiment", str(PAPER), "--preset", "smoke", "--list", "--only", "table5"]) == 0
-    assert capsys.readouterr().out.split() == ["table5/nut_assembly/clip_whole_image", "table5/nut_assembly/clip_owlv1_crop"]
+    assert capsys.readouterr().out.split() == [
+        "table5/nut_assembly/clip_whole_image",
+        "table5/nut_assembly/clip_owlv1_crop",
+    ]

@@ -46,8 +46,16 @@ horizon = 5
 
 
 def _folders(tmp_path: Path, runs: str = "runs") -> list[str]:
-    return ["--warehouse", str(tmp_path / "wh"), "--data", str(tmp_path / "data"), "--runs", str(tmp_path / runs),
-            "--reports", str(tmp_path / "reports")]
+    return [
+        "--warehouse",
+        str(tmp_path / "wh"),
+        "--data",
+        str(tmp_path / "data"),
+        "--runs",
+        str(tmp_path / runs),
+        "--reports",
+        str(tmp_path / "reports"),
+    ]
 
 
 @pytest.mark.slow
@@ -61,12 +69,20 @@ def test_smoke_preset_writes_every_table_and_row_and_marks_tiny(tmp_path, capsys
     folder = tmp_path / "reports" / "paper" / "smoke"
     results = json.loads((folder / "results.json").read_text())
     cells = {c["cell"]: c for c in results["cells"]}
-    expected = [f"{t}/{g}/{r}" for t, groups, rows in (
-        ("table2", ["nut_assembly", "can_pick", "office"],
-         ["all", "behavior_retrieval", "clip_owlv1", "clip_owlv2", "success_only"]),
-        ("table3", ["can_pick_from_mixed"], ["clip_owlv1", "clip_owlv2"]),
-        ("table5", ["nut_assembly"], ["clip_whole_image", "clip_owlv1_crop"]),
-    ) for g in groups for r in rows]
+    expected = [
+        f"{t}/{g}/{r}"
+        for t, groups, rows in (
+            (
+                "table2",
+                ["nut_assembly", "can_pick", "office"],
+                ["all", "behavior_retrieval", "clip_owlv1", "clip_owlv2", "success_only"],
+            ),
+            ("table3", ["can_pick_from_mixed"], ["clip_owlv1", "clip_owlv2"]),
+            ("table5", ["nut_assembly"], ["clip_whole_image", "clip_owlv1_crop"]),
+        )
+        for g in groups
+        for r in rows
+    ]
     assert sorted(cells) == sorted(expected)
     for cell in cells.values():
         retrieved = cell["method"] == "retrieved"
@@ -106,8 +122,12 @@ def test_smoke_preset_writes_every_table_and_row_and_marks_tiny(tmp_path, capsys
 def test_a_killed_run_resumes_to_the_uninterrupted_weights(tmp_path):
     path = tmp_path / "one.toml"
     path.write_text(ONE_CELL)
-    child = subprocess.Popen(zsbr_command("experiment", str(path), "--preset", "small", *_folders(tmp_path)),
-                             cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    child = subprocess.Popen(
+        zsbr_command("experiment", str(path), "--preset", "small", *_folders(tmp_path)),
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     run = tmp_path / "runs" / "resume" / "small" / "t" / "can_pick" / "all" / "d0_t0"
     metrics, deadline = run / run_dir.METRICS_FILE, time.monotonic() + 300
     while not (metrics.exists() and len(metrics.read_text().splitlines()) >= 3) and time.monotonic() < deadline:

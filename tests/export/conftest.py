@@ -46,8 +46,9 @@ class Pipeline:
 
     def decisions(self, dataset: str) -> dict[str, bool]:
         with db.read(self.warehouse) as con:
-            rows = con.execute("SELECT episode_id, retrieved FROM retrievals WHERE task = ? AND dataset = ?",
-                               [TASK, dataset]).fetchall()
+            rows = con.execute(
+                "SELECT episode_id, retrieved FROM retrievals WHERE task = ? AND dataset = ?", [TASK, dataset]
+            ).fetchall()
         return dict(rows)
 
 
@@ -77,11 +78,28 @@ def pipeline(tmp_path_factory, tiny_models) -> Pipeline:
     ingest_file(warehouse, files["robot"], "robot", "lerobot")
     flags = ["--warehouse", str(warehouse.root)]
     prompts = [f"--{role}={text}" for role, texts in PROMPTS.items() for text in texts]
-    assert main(["task", "add", TASK, *prompts, "--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"],
-                 "--threshold", "0", *flags]) == 0
+    assert (
+        main(
+            [
+                "task",
+                "add",
+                TASK,
+                *prompts,
+                "--detector",
+                tiny_models["owlvit"],
+                "--clip",
+                tiny_models["clip"],
+                "--threshold",
+                "0",
+                *flags,
+            ]
+        )
+        == 0
+    )
     for dataset in ("one", "mixed", "moved", "robot"):
-        config = EmbedConfig(dataset, detector=tiny_models["owlvit"], clip=tiny_models["clip"], dtype="fp32",
-                             top_k=TOP_K, k_crop=TOP_K)
+        config = EmbedConfig(
+            dataset, detector=tiny_models["owlvit"], clip=tiny_models["clip"], dtype="fp32", top_k=TOP_K, k_crop=TOP_K
+        )
         run_embed(warehouse, config, progress=False)
         assert main(["retrieve", TASK, "--dataset", dataset, *flags]) == 0
     files["moved_elsewhere"] = files["moved"].rename(root / "moved_elsewhere.hdf5")

@@ -20,8 +20,7 @@ def export(capsys, pipeline, *argv: str) -> tuple[int, str, str]:
     return code, captured.out, captured.err
 
 
-def assert_refused(capsys, pipeline, argv, *phrases, watch: tuple[Path, ...] = (), task: str = TASK,
-                   warehouse=None):
+def assert_refused(capsys, pipeline, argv, *phrases, watch: tuple[Path, ...] = (), task: str = TASK, warehouse=None):
     """Exit 2 with one error line naming `phrases`; the files in `watch` and their folders unchanged."""
     before = {p: _state(p) for p in watch}
     root = str((warehouse or pipeline.warehouse).root)
@@ -57,12 +56,14 @@ def contents(path: Path, skip: tuple[str, ...] = ()) -> dict:
     """Every dataset's values and every attribute of an HDF5 file, less the objects in `skip`."""
     found = {}
     with h5py.File(path, "r") as file:
+
         def visit(name, obj):
             if name in skip:
                 return
             attrs = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in obj.attrs.items()}
             value = obj[()].tolist() if isinstance(obj, h5py.Dataset) else None
             found[name] = (value, attrs)
+
         found["/"] = (None, dict(file.attrs))
         file.visititems(visit)
     return found

@@ -32,12 +32,18 @@ def _temporaries(folder, name):
 
 def _signal_mid_write(pipeline, folder, name, signum, *argv) -> subprocess.CompletedProcess:
     """Start an export, send `signum` as soon as its temporary file beside `name` appears."""
-    command = zsbr_command("export", TASK, "--dataset", "moved", "--to", "robomimic", *argv,
-                           "--warehouse", str(pipeline.warehouse.root))
+    command = zsbr_command(
+        "export", TASK, "--dataset", "moved", "--to", "robomimic", *argv, "--warehouse", str(pipeline.warehouse.root)
+    )
     # SIGINT as a terminal sends it: a local Ray started earlier in the session leaves it ignored in
     # this process, and an ignored signal is inherited by the child
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    process = subprocess.Popen(
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     deadline = time.monotonic() + 120
     while not _temporaries(folder, name):
         assert process.poll() is None, f"the export ended before it was caught writing: {process.communicate()}"
@@ -59,8 +65,9 @@ def test_a_killed_export_leaves_no_half_file_and_the_next_one_cleans_up(pipeline
     assert not out.exists()  # the target never existed half-written
     assert len(_temporaries(out_dir, out.name)) == 1  # the dead process's, hidden beside it
     assert sha256(source) == digest
-    code, _, stderr = export(capsys, pipeline, "--dataset", "moved", "--to", "robomimic", str(out),
-                             "--source", str(source))
+    code, _, stderr = export(
+        capsys, pipeline, "--dataset", "moved", "--to", "robomimic", str(out), "--source", str(source)
+    )
     assert code == 0, stderr
     assert sorted(p.name for p in out_dir.iterdir()) == [out.name]  # the dead one's temporary file is gone
     assert mask(out) == demo_order(e for e, r in pipeline.decisions("moved").items() if r)

@@ -23,7 +23,9 @@ def _retrievals(pipeline, dataset: str) -> dict[str, tuple]:
         rows = con.execute(
             "SELECT r.episode_id, r.margin, r.detected, r.retrieved, e.success_label, e.meta_episode_index, "
             "r.detector_key, r.clip_key FROM retrievals AS r JOIN episodes AS e USING (dataset, episode_id) "
-            "WHERE r.task = ? AND r.dataset = ? ORDER BY r.episode_id", [TASK, dataset]).fetchall()
+            "WHERE r.task = ? AND r.dataset = ? ORDER BY r.episode_id",
+            [TASK, dataset],
+        ).fetchall()
     return {row[0]: row[1:] for row in rows}
 
 
@@ -40,8 +42,9 @@ def test_episodes_json_lists_the_decisions_with_models_and_prompts(pipeline, tmp
     doc = json.loads(out.read_text())
     expected = _retrievals(pipeline, "one")
     assert doc["episode_ids"] == sorted(e for e, row in expected.items() if row[2])
-    assert {r["episode_id"]: (r["margin"], r["detected"], r["retrieved"], r["success_label"])
-            for r in doc["episodes"]} == {e: row[:4] for e, row in expected.items()}
+    assert {
+        r["episode_id"]: (r["margin"], r["detected"], r["retrieved"], r["success_label"]) for r in doc["episodes"]
+    } == {e: row[:4] for e, row in expected.items()}
     assert doc["episode_index"] is None and all(r["episode_index"] is None for r in doc["episodes"])
     detector_key, clip_key = next(iter(expected.values()))[5:]
     assert (doc["detector"]["model_key"], doc["clip"]["model_key"]) == (detector_key, clip_key)
@@ -74,7 +77,9 @@ def test_parquet_holds_the_retrievals_rows_joined_with_their_episodes(pipeline, 
         expected = con.sql(
             "SELECT r.*, e.source_uri, e.num_steps, e.task AS episode_task, e.success_label FROM retrievals AS r "
             "JOIN episodes AS e USING (dataset, episode_id) WHERE r.task = $task AND r.dataset = 'one' "
-            "ORDER BY r.episode_id", params={"task": TASK}).to_arrow_table()
+            "ORDER BY r.episode_id",
+            params={"task": TASK},
+        ).to_arrow_table()
     assert table.select(expected.column_names).to_pylist() == expected.to_pylist()
     assert "model_file" not in table.column_names and all(table["is_tiny_random"].to_pylist())
     provenance = json.loads(table.schema.metadata[b"zsbr"])
@@ -100,7 +105,17 @@ def test_the_export_names_the_task_as_it_decided_not_as_it_was_changed_since(pri
         decided = get_task(con, TASK)
         add_task(con, replace(decided, success_prompts=("a red cube",), threshold=0.5), replace=True)
     out = tmp_path / "changed.json"
-    argv = ["export", TASK, "--dataset", "one", "--to", "episodes", str(out), "--warehouse", str(private_warehouse.root)]
+    argv = [
+        "export",
+        TASK,
+        "--dataset",
+        "one",
+        "--to",
+        "episodes",
+        str(out),
+        "--warehouse",
+        str(private_warehouse.root),
+    ]
     assert main(argv) == 0
     doc = json.loads(out.read_text())
     assert doc["prompts"] == PROMPTS and doc["rules"]["threshold"] == 0 and doc["task_note"] is None

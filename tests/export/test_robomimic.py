@@ -39,11 +39,19 @@ def test_the_copy_holds_exactly_the_retrieved_demos(pipeline, tmp_path, capsys):
 
 def test_a_dataset_of_two_prefixed_files_exports_one_file_at_a_time(pipeline, tmp_path, capsys):
     out = tmp_path / "b_zsbr.hdf5"
-    assert_refused(capsys, pipeline, ["--dataset", "mixed", "--to", "robomimic", str(out)],
-                   "mixes 2 source files", str(pipeline.files["a"]), str(pipeline.files["b"]), "--source FILE",
-                   watch=(out,))
-    code, _, stderr = export(capsys, pipeline, "--dataset", "mixed", "--to", "robomimic", str(out),
-                             "--source", str(pipeline.files["b"]))
+    assert_refused(
+        capsys,
+        pipeline,
+        ["--dataset", "mixed", "--to", "robomimic", str(out)],
+        "mixes 2 source files",
+        str(pipeline.files["a"]),
+        str(pipeline.files["b"]),
+        "--source FILE",
+        watch=(out,),
+    )
+    code, _, stderr = export(
+        capsys, pipeline, "--dataset", "mixed", "--to", "robomimic", str(out), "--source", str(pipeline.files["b"])
+    )
     assert code == 0, stderr
     decisions = {e.removeprefix("b_"): r for e, r in pipeline.decisions("mixed").items() if e.startswith("b_")}
     assert mask(out) == demo_order(d for d, r in decisions.items() if r)
@@ -53,10 +61,26 @@ def test_a_dataset_of_two_prefixed_files_exports_one_file_at_a_time(pipeline, tm
 
 def test_a_moved_source_is_found_with_source(pipeline, tmp_path, capsys):
     out = tmp_path / "moved_zsbr.hdf5"
-    assert_refused(capsys, pipeline, ["--dataset", "moved", "--to", "robomimic", str(out)],
-                   str(pipeline.files["moved"]), "not there any more", "--source FILE", watch=(out,))
-    code, _, stderr = export(capsys, pipeline, "--dataset", "moved", "--to", "robomimic", str(out),
-                             "--source", str(pipeline.files["moved_elsewhere"]))
+    assert_refused(
+        capsys,
+        pipeline,
+        ["--dataset", "moved", "--to", "robomimic", str(out)],
+        str(pipeline.files["moved"]),
+        "not there any more",
+        "--source FILE",
+        watch=(out,),
+    )
+    code, _, stderr = export(
+        capsys,
+        pipeline,
+        "--dataset",
+        "moved",
+        "--to",
+        "robomimic",
+        str(out),
+        "--source",
+        str(pipeline.files["moved_elsewhere"]),
+    )
     assert code == 0, stderr
     assert mask(out) == demo_order(e for e, r in pipeline.decisions("moved").items() if r)
 
@@ -68,8 +92,9 @@ def test_in_place_replaces_its_own_masks_and_keeps_the_others(pipeline, tmp_path
         file[f"mask/{MASK}"] = np.array([b"demo_0", b"stale"])  # an earlier export's, to be replaced
     before = contents(path, skip=(f"mask/{MASK}",))
     for _ in range(2):  # a second export replaces the masks again, adds nothing
-        code, stdout, stderr = export(capsys, pipeline, "--dataset", "moved", "--to", "robomimic", "--in-place",
-                                      "--source", str(path))
+        code, stdout, stderr = export(
+            capsys, pipeline, "--dataset", "moved", "--to", "robomimic", "--in-place", "--source", str(path)
+        )
         assert code == 0, stderr
         assert "re-ingests" in stdout
     decisions = pipeline.decisions("moved")
@@ -89,48 +114,90 @@ def _with_demo_9(path):
         file.copy("data/demo_0", "data/demo_9")
 
 
-@pytest.mark.parametrize("change, phrase", [
-    (_without_demo_1, "1 episode(s) missing from the file (e.g. demo_1)"),
-    (_with_demo_9, "1 demo(s) not in the dataset (e.g. demo_9)"),
-])
+@pytest.mark.parametrize(
+    "change, phrase",
+    [
+        (_without_demo_1, "1 episode(s) missing from the file (e.g. demo_1)"),
+        (_with_demo_9, "1 demo(s) not in the dataset (e.g. demo_9)"),
+    ],
+)
 def test_refuses_a_file_whose_demos_are_not_the_datasets(pipeline, tmp_path, capsys, change, phrase):
     path = shutil.copyfile(pipeline.files["moved_elsewhere"], tmp_path / "changed.hdf5")
     change(path)
     for mode in (["robomimic", str(tmp_path / "out.hdf5")], ["robomimic", "--in-place"]):
-        assert_refused(capsys, pipeline, ["--dataset", "moved", "--to", *mode, "--source", str(path)],
-                       str(path), "not dataset 'moved''s episodes", phrase,
-                       watch=(path, tmp_path / "out.hdf5"))
+        assert_refused(
+            capsys,
+            pipeline,
+            ["--dataset", "moved", "--to", *mode, "--source", str(path)],
+            str(path),
+            "not dataset 'moved''s episodes",
+            phrase,
+            watch=(path, tmp_path / "out.hdf5"),
+        )
 
 
 def test_refuses_a_file_whose_demo_lengths_differ(pipeline, tmp_path, capsys):
     path = write_robomimic_hdf5(tmp_path / "other.hdf5", lengths=[6, 9, 7, 8, 11], image_size=8)
-    assert_refused(capsys, pipeline, ["--dataset", "moved", "--to", "robomimic", "--in-place", "--source", str(path)],
-                   "1 demo(s) differ in length (e.g. demo_4: 11 steps in the file, 10 ingested)", watch=(path,))
+    assert_refused(
+        capsys,
+        pipeline,
+        ["--dataset", "moved", "--to", "robomimic", "--in-place", "--source", str(path)],
+        "1 demo(s) differ in length (e.g. demo_4: 11 steps in the file, 10 ingested)",
+        watch=(path,),
+    )
 
 
 def test_refuses_sources_that_are_not_robomimic_files(pipeline, tmp_path, capsys):
     out = tmp_path / "out.hdf5"
     raw = write_robosuite_raw_hdf5(tmp_path / "demo.hdf5")
-    assert_refused(capsys, pipeline, ["--dataset", "moved", "--to", "robomimic", str(out), "--source", str(raw)],
-                   "raw robosuite demo.hdf5", watch=(out, raw))
+    assert_refused(
+        capsys,
+        pipeline,
+        ["--dataset", "moved", "--to", "robomimic", str(out), "--source", str(raw)],
+        "raw robosuite demo.hdf5",
+        watch=(out, raw),
+    )
     notes = tmp_path / "notes.hdf5"
     notes.write_text("not HDF5\n")
-    assert_refused(capsys, pipeline, ["--dataset", "moved", "--to", "robomimic", str(out), "--source", str(notes)],
-                   "not a readable HDF5", watch=(out, notes))
-    assert_refused(capsys, pipeline, ["--dataset", "robot", "--to", "robomimic", str(out)],
-                   "comes from lerobot source(s), not robomimic HDF5", "--to episodes", watch=(out,))
+    assert_refused(
+        capsys,
+        pipeline,
+        ["--dataset", "moved", "--to", "robomimic", str(out), "--source", str(notes)],
+        "not a readable HDF5",
+        watch=(out, notes),
+    )
+    assert_refused(
+        capsys,
+        pipeline,
+        ["--dataset", "robot", "--to", "robomimic", str(out)],
+        "comes from lerobot source(s), not robomimic HDF5",
+        "--to episodes",
+        watch=(out,),
+    )
 
 
 def test_refuses_without_a_retrieval_or_with_mixed_models(pipeline, private_warehouse, tmp_path, capsys):
     out = tmp_path / "out.hdf5"
     for to, target in (("robomimic", out), ("episodes", tmp_path / "out.json"), ("parquet", tmp_path / "o.parquet")):
-        assert_refused(capsys, pipeline, ["--dataset", "one", "--to", to, str(target)], "no retrievals for task "
-                       "'can_pick' on dataset 'one': run the retrieval first", task="can_pick", watch=(target,))
+        assert_refused(
+            capsys,
+            pipeline,
+            ["--dataset", "one", "--to", to, str(target)],
+            "no retrievals for task 'can_pick' on dataset 'one': run the retrieval first",
+            task="can_pick",
+            watch=(target,),
+        )
     with db.write(private_warehouse) as con:
         con.execute("UPDATE retrievals SET clip_key = 'clip-other' WHERE dataset = 'one' AND episode_id = 'demo_0'")
     before = sha256(private_warehouse.db_path)
-    assert_refused(capsys, pipeline, ["--dataset", "one", "--to", "robomimic", str(out)], "mix 2 model pairs",
-                   warehouse=private_warehouse, watch=(out,))
+    assert_refused(
+        capsys,
+        pipeline,
+        ["--dataset", "one", "--to", "robomimic", str(out)],
+        "mix 2 model pairs",
+        warehouse=private_warehouse,
+        watch=(out,),
+    )
     assert sha256(private_warehouse.db_path) == before
 
 

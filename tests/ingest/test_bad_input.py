@@ -28,7 +28,8 @@ def run_cli(capsys, *argv) -> tuple[int, str]:
 def tree(root) -> list[str]:
     # Lock files (.locks/) are how jobs take turns, not data: they stay, as pip's and HF's do.
     return sorted(
-        str(p.relative_to(root)) for p in root.rglob("*")
+        str(p.relative_to(root))
+        for p in root.rglob("*")
         if p.is_file() and p.name != "zsbr.duckdb" and p.relative_to(root).parts[0] != ".locks"
     )
 
@@ -53,7 +54,9 @@ def assert_rejected(capsys, warehouse, argv, *phrases):
 def test_a_file_that_is_not_hdf5(capsys, warehouse, tmp_path):
     path = tmp_path / "notes.hdf5"
     path.write_text("these are not the droids you are looking for\n")
-    assert_rejected(capsys, warehouse, ["ingest", "robomimic", str(path), "--dataset", "demo"], str(path), "not a readable HDF5")
+    assert_rejected(
+        capsys, warehouse, ["ingest", "robomimic", str(path), "--dataset", "demo"], str(path), "not a readable HDF5"
+    )
 
 
 def test_a_truncated_hdf5(capsys, warehouse, good_file):
@@ -65,7 +68,9 @@ def test_a_truncated_hdf5(capsys, warehouse, good_file):
 def test_a_demo_missing_actions(capsys, warehouse, good_file):
     with h5py.File(good_file, "a") as f:
         del f["data/demo_2/actions"]
-    assert_rejected(capsys, warehouse, ["ingest", "robomimic", str(good_file), "--dataset", "demo"], "demo_2", "no 'actions'")
+    assert_rejected(
+        capsys, warehouse, ["ingest", "robomimic", str(good_file), "--dataset", "demo"], "demo_2", "no 'actions'"
+    )
 
 
 def test_obs_whose_length_disagrees_with_actions(capsys, warehouse, good_file):
@@ -74,8 +79,12 @@ def test_obs_whose_length_disagrees_with_actions(capsys, warehouse, good_file):
         del f["data/demo_1/obs/robot0_eef_pos"]
         f["data/demo_1/obs/robot0_eef_pos"] = obs[:-1]
     assert_rejected(
-        capsys, warehouse, ["ingest", "robomimic", str(good_file), "--dataset", "demo"],
-        "demo_1", "obs/robot0_eef_pos has", "but actions has",
+        capsys,
+        warehouse,
+        ["ingest", "robomimic", str(good_file), "--dataset", "demo"],
+        "demo_1",
+        "obs/robot0_eef_pos has",
+        "but actions has",
     )
 
 
@@ -85,14 +94,18 @@ def test_a_damaged_object_header(capsys, warehouse, good_file):
     at = data.find(b"num_samples")  # a demo's attribute message: its name follows an 8-byte header
     data[at - 8 : at] = b"\xff" * 8
     good_file.write_bytes(bytes(data))
-    assert_rejected(capsys, warehouse, ["ingest", "robomimic", str(good_file), "--dataset", "demo"], str(good_file), "cannot read")
+    assert_rejected(
+        capsys, warehouse, ["ingest", "robomimic", str(good_file), "--dataset", "demo"], str(good_file), "cannot read"
+    )
 
 
 def test_a_truncated_rlds_shard(capsys, warehouse, bc_z_dir, tmp_path):
     copy = shutil.copytree(bc_z_dir, tmp_path / "bc_z" / "0.1.0")
     (shard,) = copy.glob("*-train.tfrecord-*")
     shard.write_bytes(shard.read_bytes()[:500])
-    assert_rejected(capsys, warehouse, ["ingest", "rlds", str(copy), "--dataset", "bc_z"], str(copy), "cannot read split 'train'")
+    assert_rejected(
+        capsys, warehouse, ["ingest", "rlds", str(copy), "--dataset", "bc_z"], str(copy), "cannot read split 'train'"
+    )
 
 
 def test_a_lerobot_episode_row_without_its_length(capsys, warehouse, lerobot_v21_dir, tmp_path):
@@ -100,7 +113,11 @@ def test_a_lerobot_episode_row_without_its_length(capsys, warehouse, lerobot_v21
     rows = (copy / "meta/episodes.jsonl").read_text().splitlines()
     (copy / "meta/episodes.jsonl").write_text("\n".join([json.dumps({"episode_index": 0}), *rows[1:]]) + "\n")
     assert_rejected(
-        capsys, warehouse, ["ingest", "lerobot", str(copy), "--dataset", "v21"], "episodes.jsonl", "episode_index and length"
+        capsys,
+        warehouse,
+        ["ingest", "lerobot", str(copy), "--dataset", "v21"],
+        "episodes.jsonl",
+        "episode_index and length",
     )
 
 
@@ -126,7 +143,9 @@ def test_an_rlds_directory_without_tfds_metadata(capsys, warehouse, tmp_path):
 
 @pytest.mark.parametrize("name", ["../escape", "drop table episodes", "1abc", "", "a" * 65])
 def test_a_dataset_name_that_is_not_a_safe_identifier(capsys, warehouse, good_file, name):
-    assert_rejected(capsys, warehouse, ["ingest", "robomimic", str(good_file), "--dataset", name], "not a safe identifier")
+    assert_rejected(
+        capsys, warehouse, ["ingest", "robomimic", str(good_file), "--dataset", name], "not a safe identifier"
+    )
 
 
 def test_a_failure_in_the_middle_of_a_reingest_keeps_the_previous_rows(capsys, warehouse, good_file):
@@ -138,7 +157,18 @@ def test_a_failure_in_the_middle_of_a_reingest_keeps_the_previous_rows(capsys, w
 
 def test_a_killed_ingest_leaves_the_warehouse_as_it_was_and_a_rerun_completes(tmp_path, good_file):
     root = tmp_path / "wh"
-    cmd = [sys.executable, "-m", "zsbr.cli", "ingest", "robomimic", str(good_file), "--dataset", "demo", "--warehouse", str(root)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "zsbr.cli",
+        "ingest",
+        "robomimic",
+        str(good_file),
+        "--dataset",
+        "demo",
+        "--warehouse",
+        str(root),
+    ]
     assert subprocess.run(cmd, capture_output=True).returncode == 0
     before = tree(root)
     big = write_robomimic_hdf5(tmp_path / "good.hdf5", num_demos=60, cameras=("agentview",), image_size=96)

@@ -44,8 +44,12 @@ def query(warehouse, sql: str, *params) -> list[tuple]:
 
 
 def frames_of(warehouse, dataset: str, camera: str) -> dict[tuple[str, int], np.ndarray]:
-    rows = query(warehouse, "SELECT episode_id, step_index, image, image_format FROM frames"
-                 " WHERE dataset = ? AND camera = ?", dataset, camera)
+    rows = query(
+        warehouse,
+        "SELECT episode_id, step_index, image, image_format FROM frames WHERE dataset = ? AND camera = ?",
+        dataset,
+        camera,
+    )
     assert {r[3] for r in rows} <= {"png"}
     return {(e, s): np.asarray(Image.open(io.BytesIO(image))) for e, s, image, _ in rows}
 
@@ -119,8 +123,11 @@ def test_v3_default_keeps_each_episode_last_frame_only(warehouse, v3):
 def test_v3_episodes_and_steps_follow_the_metadata_and_data(warehouse, v3):
     root, meta = v3
     ingest(warehouse, root, "v3", camera="top")
-    rows = query(warehouse, "SELECT episode_id, num_steps, instruction, success_label, label_source, split,"
-                 " meta_episode_index, env_meta FROM episodes ORDER BY episode_id")
+    rows = query(
+        warehouse,
+        "SELECT episode_id, num_steps, instruction, success_label, label_source, split,"
+        " meta_episode_index, env_meta FROM episodes ORDER BY episode_id",
+    )
     assert [r[:7] for r in rows] == [
         (f"episode_{i:06d}", m["length"], TASKS[i % 2], i % 2 == 0, "next.reward[-1]", "train", i)
         for i, m in enumerate(meta)
@@ -129,8 +136,11 @@ def test_v3_episodes_and_steps_follow_the_metadata_and_data(warehouse, v3):
     assert {r[0] for r in query(warehouse, "SELECT DISTINCT camera FROM frames")} == {"top"}
     for m in meta:
         source = source_rows(root / f"data/chunk-000/file-{m['data/file_index']:03d}.parquet", m["episode_index"])
-        steps = query(warehouse, "SELECT action, obs_state, obs_timestamp, reward, done FROM steps"
-                      " WHERE episode_id = ? ORDER BY step_index", f"episode_{m['episode_index']:06d}")
+        steps = query(
+            warehouse,
+            "SELECT action, obs_state, obs_timestamp, reward, done FROM steps WHERE episode_id = ? ORDER BY step_index",
+            f"episode_{m['episode_index']:06d}",
+        )
         assert_same_actions_and_state(steps, source)
         np.testing.assert_array_equal(np.array([s[2][0] for s in steps], np.float32), source["timestamp"])
         assert [s[3] for s in steps] == pytest.approx(source["next.reward"])
@@ -141,16 +151,21 @@ def test_v21_stride_frames_and_images_stored_in_the_parquet(warehouse, lerobot_v
     root = lerobot_v21_dir
     ingest(warehouse, root, "v21", frames="stride:3")
     video = frames_of(warehouse, "v21", "cam_high")
-    stored = {(e, s): (image, fmt, h, w) for e, s, image, fmt, h, w in query(
-        warehouse, "SELECT episode_id, step_index, image, image_format, height, width FROM frames"
-        " WHERE camera = 'wrist'")}
+    stored = {
+        (e, s): (image, fmt, h, w)
+        for e, s, image, fmt, h, w in query(
+            warehouse,
+            "SELECT episode_id, step_index, image, image_format, height, width FROM frames WHERE camera = 'wrist'",
+        )
+    }
     for info in map(json.loads, (root / "meta/episodes.jsonl").read_text().splitlines()):
         e, n = info["episode_index"], info["length"]
         wanted = sorted({*range(0, n, 3), n - 1})
         episode_id = f"episode_{e:06d}"
         assert sorted(s for (i, s) in video if i == episode_id) == wanted
-        decoded = direct_decode(root / f"videos/chunk-000/observation.images.cam_high/episode_{e:06d}.mp4",
-                                [s / 10 for s in wanted])
+        decoded = direct_decode(
+            root / f"videos/chunk-000/observation.images.cam_high/episode_{e:06d}.mp4", [s / 10 for s in wanted]
+        )
         for step, expected in zip(wanted, decoded):
             np.testing.assert_array_equal(video[(episode_id, step)], expected)
             assert nearest_source_frame(video[(episode_id, step)], range(n)) == step
@@ -161,8 +176,10 @@ def test_v21_stride_frames_and_images_stored_in_the_parquet(warehouse, lerobot_v
 
 def test_v21_labels_tasks_and_nested_names(warehouse, lerobot_v21_dir):
     ingest(warehouse, lerobot_v21_dir, "v21", camera="observation.images.cam_high")
-    rows = query(warehouse, "SELECT episode_id, instruction, success_label, label_source, env_meta FROM episodes"
-                 " ORDER BY episode_id")
+    rows = query(
+        warehouse,
+        "SELECT episode_id, instruction, success_label, label_source, env_meta FROM episodes ORDER BY episode_id",
+    )
     assert [r[:4] for r in rows] == [
         (f"episode_{i:06d}", TASKS[i % 2], i % 2 == 1, "next.success[-1]") for i in range(3)
     ]
@@ -180,20 +197,37 @@ def v21_copy(tmp_path):
 def test_a_missing_mp4_is_refused_naming_the_file_and_the_episodes(capsys, warehouse, v21_copy):
     (v21_copy / "videos/chunk-000/observation.images.cam_high/episode_000001.mp4").unlink()
     assert_rejected(
-        capsys, warehouse, ["ingest", "lerobot", str(v21_copy), "--dataset", "v21"],
-        "videos/chunk-000/observation.images.cam_high/episode_000001.mp4", "(episodes 1)", "--skip-missing-videos",
+        capsys,
+        warehouse,
+        ["ingest", "lerobot", str(v21_copy), "--dataset", "v21"],
+        "videos/chunk-000/observation.images.cam_high/episode_000001.mp4",
+        "(episodes 1)",
+        "--skip-missing-videos",
     )
 
 
 def test_skip_missing_videos_ingests_those_episodes_without_frames(capsys, warehouse, v21_copy):
     (v21_copy / "videos/chunk-000/observation.images.cam_high/episode_000001.mp4").unlink()
-    code, err = run_cli(capsys, "ingest", "lerobot", str(v21_copy), "--dataset", "v21", "--skip-missing-videos",
-                        "--frames", "all", "--warehouse", str(warehouse.root))
+    code, err = run_cli(
+        capsys,
+        "ingest",
+        "lerobot",
+        str(v21_copy),
+        "--dataset",
+        "v21",
+        "--skip-missing-videos",
+        "--frames",
+        "all",
+        "--warehouse",
+        str(warehouse.root),
+    )
     assert code == 0, err
     assert query(warehouse, "SELECT count(*) FROM episodes")[0][0] == 3
     assert query(warehouse, "SELECT count(*) FROM steps")[0][0] == 6 + 8 + 5
     assert query(warehouse, "SELECT episode_id, count(*) FROM frames GROUP BY ALL ORDER BY 1") == [
-        ("episode_000000", 6), ("episode_000002", 5)]
+        ("episode_000000", 6),
+        ("episode_000002", 5),
+    ]
 
 
 def test_the_summary_says_which_frames_were_left_out(warehouse, v21_copy):
@@ -214,8 +248,14 @@ def test_an_unknown_version_is_refused(capsys, warehouse, v21_copy, version):
     info = json.loads((v21_copy / "meta/info.json").read_text())
     info["codebase_version"] = version
     (v21_copy / "meta/info.json").write_text(json.dumps(info))
-    assert_rejected(capsys, warehouse, ["ingest", "lerobot", str(v21_copy), "--dataset", "v21"],
-                    "codebase_version", repr(version), "v2.1")
+    assert_rejected(
+        capsys,
+        warehouse,
+        ["ingest", "lerobot", str(v21_copy), "--dataset", "v21"],
+        "codebase_version",
+        repr(version),
+        "v2.1",
+    )
 
 
 @pytest.mark.parametrize(
@@ -231,10 +271,17 @@ def test_a_directory_without_info_json_is_refused(capsys, warehouse, tmp_path):
 
 # The shared real datasets: Unitree G1 (v2.1, 3 of 100 MP4s) and SO-101 (v3.0, no MP4s).
 
+
 def test_real_g1_v21_refuses_its_missing_videos_and_leaves_the_warehouse_unchanged(capsys, warehouse):
     root = shared("lerobot_v2_1_g1")
-    assert_rejected(capsys, warehouse, ["ingest", "lerobot", str(root), "--dataset", "g1"],
-                    "97 video file(s) missing", "episode_000000.mp4", "(episodes 0, 3, 5-99)")
+    assert_rejected(
+        capsys,
+        warehouse,
+        ["ingest", "lerobot", str(root), "--dataset", "g1"],
+        "97 video file(s) missing",
+        "episode_000000.mp4",
+        "(episodes 0, 3, 5-99)",
+    )
 
 
 def test_real_g1_v21_ingests_with_skip_missing_videos(warehouse):
@@ -246,8 +293,11 @@ def test_real_g1_v21_ingests_with_skip_missing_videos(warehouse):
     assert rows == [(m["episode_index"], m["length"], "Pick up the yellow bottle on the table.") for m in meta]
     for e in (0, 4, 99):
         source = source_rows(root / f"data/chunk-000/episode_{e:06d}.parquet", e)
-        steps = query(warehouse, "SELECT action, obs_state FROM steps WHERE episode_id = ? ORDER BY step_index",
-                      f"episode_{e:06d}")
+        steps = query(
+            warehouse,
+            "SELECT action, obs_state FROM steps WHERE episode_id = ? ORDER BY step_index",
+            f"episode_{e:06d}",
+        )
         assert_same_actions_and_state(steps, source)
     frames = frames_of(warehouse, "g1", "cam_high")
     assert sorted(frames) == [(f"episode_{e:06d}", meta[e]["length"] - 1) for e in (1, 2, 4)]
@@ -261,9 +311,14 @@ def test_real_g1_v21_ingests_with_skip_missing_videos(warehouse):
 
 def test_real_so101_v30_refuses_its_missing_videos(capsys, warehouse):
     root = shared("lerobot_v3_0_so101")
-    assert_rejected(capsys, warehouse, ["ingest", "lerobot", str(root), "--dataset", "so101"],
-                    "videos/observation.images.front/chunk-000/file-000.mp4",
-                    "videos/observation.images.top/chunk-000/file-000.mp4", "(episodes 0-3)")
+    assert_rejected(
+        capsys,
+        warehouse,
+        ["ingest", "lerobot", str(root), "--dataset", "so101"],
+        "videos/observation.images.front/chunk-000/file-000.mp4",
+        "videos/observation.images.top/chunk-000/file-000.mp4",
+        "(episodes 0-3)",
+    )
 
 
 def test_real_so101_v30_ingests_with_skip_missing_videos(warehouse):
@@ -283,12 +338,17 @@ def test_real_g1_episodes_with_their_videos_decode_first_and_last_frames(warehou
     root = shared("lerobot_v2_1_g1")
     copy = tmp_path / "g1"
     shutil.copytree(root / "meta", copy / "meta")
-    keep = [line for line in (root / "meta/episodes.jsonl").read_text().splitlines()
-            if json.loads(line)["episode_index"] in (1, 2, 4)]
+    keep = [
+        line
+        for line in (root / "meta/episodes.jsonl").read_text().splitlines()
+        if json.loads(line)["episode_index"] in (1, 2, 4)
+    ]
     (copy / "meta/episodes.jsonl").write_text("\n".join(keep) + "\n")
     for e in (1, 2, 4):
-        for sub in (f"data/chunk-000/episode_{e:06d}.parquet",
-                    f"videos/chunk-000/observation.images.cam_high/episode_{e:06d}.mp4"):
+        for sub in (
+            f"data/chunk-000/episode_{e:06d}.parquet",
+            f"videos/chunk-000/observation.images.cam_high/episode_{e:06d}.mp4",
+        ):
             (copy / sub).parent.mkdir(parents=True, exist_ok=True)
             (copy / sub).symlink_to(root / sub)
     summary = ingest(warehouse, copy, "g1", frames="steps:0,-1")

@@ -54,7 +54,8 @@ def test_a_multi_demo_hdf5_on_two_workers_equals_one_process(ray_cluster, tmp_pa
     (partition,) = on_ray.source_dirs("many")
     assert_parts(partition, 7)  # 2 workers x 4 ranges, at most one per demo
     assert {p.name for p in local.source_dirs("many")[0].iterdir()} == {
-        MANIFEST_FILE, *(TABLE_FILE.format(table=t) for t in SOURCE_TABLES)
+        MANIFEST_FILE,
+        *(TABLE_FILE.format(table=t) for t in SOURCE_TABLES),
     }
     assert_same_partition(on_ray, local, "many")
     assert not list((on_ray.root / ".staging").iterdir())  # the job's staging went with its commit
@@ -74,8 +75,9 @@ def test_a_multi_demo_hdf5_on_two_workers_equals_one_process(ray_cluster, tmp_pa
     episodes = dataset_episodes(on_ray, "many")
     assert episodes == dataset_episodes(local, "many")
     num_steps = {e["episode_id"]: e["num_steps"] for e in episodes}
-    got, expected = (StepsReader(w, "many", ("object",), ("agentview",)).read(list(num_steps), num_steps)
-                     for w in (on_ray, local))
+    got, expected = (
+        StepsReader(w, "many", ("object",), ("agentview",)).read(list(num_steps), num_steps) for w in (on_ray, local)
+    )
     for a, b in zip(got, expected, strict=True):
         assert a.episode_id == b.episode_id
         np.testing.assert_array_equal(a.actions, b.actions)

@@ -23,10 +23,14 @@ def bc_z_source(bc_z_dir):
 
 def test_bc_z_episodes_carry_instruction_and_success(warehouse, bc_z_dir, bc_z_source):
     summary = ingest(warehouse, bc_z_dir, "bc_z")
-    rows = db.connect(warehouse).sql(
-        "SELECT episode_id, instruction, success_label, label_source, num_steps, split, source_format"
-        " FROM episodes ORDER BY episode_id"
-    ).fetchall()
+    rows = (
+        db.connect(warehouse)
+        .sql(
+            "SELECT episode_id, instruction, success_label, label_source, num_steps, split, source_format"
+            " FROM episodes ORDER BY episode_id"
+        )
+        .fetchall()
+    )
     assert [r[0] for r in rows] == ["train_000000", "train_000001", "train_000002"]
     for row, episode in zip(rows, bc_z_source):
         steps = list(episode["steps"])
@@ -40,10 +44,14 @@ def test_bc_z_frames_keep_the_source_jpeg(warehouse, bc_z_dir, bc_z_source):
     import tensorflow as tf
 
     ingest(warehouse, bc_z_dir, "bc_z")
-    rows = db.connect(warehouse).sql(
-        "SELECT step_index, camera, image, image_format, height, width FROM frames"
-        " WHERE episode_id = 'train_000001' ORDER BY step_index"
-    ).fetchall()
+    rows = (
+        db.connect(warehouse)
+        .sql(
+            "SELECT step_index, camera, image, image_format, height, width FROM frames"
+            " WHERE episode_id = 'train_000001' ORDER BY step_index"
+        )
+        .fetchall()
+    )
     steps = list(bc_z_source[1]["steps"])
     assert len(rows) == len(steps)
     for (_step, camera, image, fmt, height, width), source in zip(rows, steps):
@@ -58,8 +66,12 @@ def test_bc_z_present_and_future_vectors_become_step_columns(warehouse, bc_z_dir
     con = db.connect(warehouse)
     columns = {r[0] for r in con.sql("DESCRIBE steps").fetchall()}
     assert {
-        "obs_present_xyz", "obs_present_axis_angle", "obs_present_sensed_close",
-        "action_future_xyz_residual", "action_future_axis_angle_residual", "action_future_target_close",
+        "obs_present_xyz",
+        "obs_present_axis_angle",
+        "obs_present_sensed_close",
+        "action_future_xyz_residual",
+        "action_future_axis_angle_residual",
+        "action_future_target_close",
     } <= columns
     row = con.execute(
         "SELECT action, action_future_xyz_residual, obs_present_xyz, reward, is_terminal FROM steps"
@@ -97,10 +109,13 @@ def test_the_dataset_directory_above_its_version_is_accepted(warehouse, bc_z_dir
 def test_a_generic_rlds_dataset_ingests_with_the_generic_mapping(warehouse, generic_rlds_dir):
     summary = ingest(warehouse, generic_rlds_dir, "generic")
     con = db.connect(warehouse)
-    assert con.sql("SELECT instruction, success_label, label_source FROM episodes").fetchall() == [
-        ("pick up the block", None, "none")
-    ] * 2
-    cameras = con.sql("SELECT camera, image_format, height, width, count(*) FROM frames GROUP BY ALL ORDER BY ALL").fetchall()
+    assert (
+        con.sql("SELECT instruction, success_label, label_source FROM episodes").fetchall()
+        == [("pick up the block", None, "none")] * 2
+    )
+    cameras = con.sql(
+        "SELECT camera, image_format, height, width, count(*) FROM frames GROUP BY ALL ORDER BY ALL"
+    ).fetchall()
     assert cameras == [("image", "png", 32, 48, 8), ("wrist_image", "png", 24, 24, 8)]
     assert con.execute("SELECT len(action), len(obs_state) FROM steps LIMIT 1").fetchone() == (7, 8)
     assert summary.counts["steps"] == 8

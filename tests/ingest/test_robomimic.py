@@ -61,12 +61,15 @@ def test_steps_hold_actions_states_rewards_and_every_low_dim_obs_key(warehouse, 
         demo = f["data/demo_3"]
         rows = table.filter(np.array(table.column("episode_id").to_pylist()) == "demo_3")
         assert rows.column("step_index").to_pylist() == list(range(len(demo["actions"])))
-        np.testing.assert_array_equal(np.stack(rows.column("action").to_numpy(zero_copy_only=False)), demo["actions"][()].astype(np.float32))
+        np.testing.assert_array_equal(
+            np.stack(rows.column("action").to_numpy(zero_copy_only=False)), demo["actions"][()].astype(np.float32)
+        )
         # states stay float64: replay needs them exact
         np.testing.assert_array_equal(np.stack(rows.column("state").to_numpy(zero_copy_only=False)), demo["states"][()])
         np.testing.assert_array_equal(rows.column("reward").to_numpy(), demo["rewards"][()].astype(np.float32))
         np.testing.assert_array_equal(
-            np.stack(rows.column("obs_object").to_numpy(zero_copy_only=False)), demo["obs/object"][()].astype(np.float32)
+            np.stack(rows.column("obs_object").to_numpy(zero_copy_only=False)),
+            demo["obs/object"][()].astype(np.float32),
         )
         assert rows.column("is_first").to_pylist()[0] and rows.column("is_last").to_pylist()[-1]
         assert sum(rows.column("is_last").to_pylist()) == 1
@@ -97,9 +100,11 @@ def test_frames_rendered_at_chosen_steps_are_read_from_the_frames_group(warehous
             f[f"data/{name}/frames/agentview_image"] = np.full((1, 16, 16, 3), 7, np.uint8)
             f[f"data/{name}/frames/agentview_step_index"] = np.array([n - 1])
     ingest(warehouse, path)
-    rows = db.connect(warehouse).sql(
-        "SELECT f.episode_id, f.step_index, e.num_steps FROM frames f JOIN episodes e USING (dataset, episode_id)"
-    ).fetchall()
+    rows = (
+        db.connect(warehouse)
+        .sql("SELECT f.episode_id, f.step_index, e.num_steps FROM frames f JOIN episodes e USING (dataset, episode_id)")
+        .fetchall()
+    )
     assert sorted(rows) == sorted((e, n - 1, n) for e, _, n in rows) and len(rows) == 2
 
 
@@ -115,7 +120,9 @@ def test_raw_robosuite_demo_file_gives_episodes_and_steps_without_frames(warehou
     path = write_robosuite_raw_hdf5(tmp_path / "demo.hdf5", lengths=(6, 9, 7))
     summary = ingest(warehouse, path, dataset="raw")
     con = db.connect(warehouse)
-    rows = con.sql("SELECT episode_id, num_steps, success_label, label_source, env_meta, source_format FROM episodes ORDER BY num_steps").fetchall()
+    rows = con.sql(
+        "SELECT episode_id, num_steps, success_label, label_source, env_meta, source_format FROM episodes ORDER BY num_steps"
+    ).fetchall()
     assert [(r[0], r[1]) for r in rows] == [("demo_1", 6), ("demo_3", 7), ("demo_2", 9)]
     assert all(r[2] is None and r[3] == "none" and r[5] == "robosuite_raw" for r in rows)
     assert json.loads(rows[0][4])["env_name"] == "PickPlaceCan"

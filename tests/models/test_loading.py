@@ -54,7 +54,9 @@ def test_registering_twice_keeps_one_row(tiny_models, warehouse):
     detector, clip = load_detector(tiny_models["owlvit"]), load_clip(tiny_models["clip"])
     register(con, detector, clip)
     register(con, detector, clip)
-    rows = con.sql("SELECT model_key, kind, family, embed_dim, image_size, is_tiny_random FROM models ORDER BY kind").fetchall()
+    rows = con.sql(
+        "SELECT model_key, kind, family, embed_dim, image_size, is_tiny_random FROM models ORDER BY kind"
+    ).fetchall()
     assert rows == [
         (clip.model_key, "clip", "clip", clip.embed_dim, 32, True),
         (detector.model_key, "detector", "owlvit", detector.embed_dim, 96, True),

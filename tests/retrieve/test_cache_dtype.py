@@ -20,7 +20,9 @@ def test_the_cache_decides_the_dtype_and_auto_breaks_ties(cached_warehouse, tiny
         assert cache_dtype(con, "multi", *keys, device="cuda") == "fp32"  # ... whatever auto would pick
         assert cache_dtype(con, "nothing_here", *keys) == "fp32"  # nothing cached: auto's choice on a CPU
         assert cache_dtype(con, "nothing_here", *keys, device="cuda") == "bf16"  # and on a GPU
-    config = EmbedConfig("demo", detector=tiny_models["owlvit"], clip=tiny_models["clip"], dtype="bf16", top_k=16, k_crop=4)
+    config = EmbedConfig(
+        "demo", detector=tiny_models["owlvit"], clip=tiny_models["clip"], dtype="bf16", top_k=16, k_crop=4
+    )
     run_embed(cached_warehouse, config, progress=False)
     with db.read(cached_warehouse) as con:
         assert cache_dtype(con, "demo", *keys) == "fp32"  # both cached: auto picks fp32 on any CPU
@@ -28,6 +30,13 @@ def test_the_cache_decides_the_dtype_and_auto_breaks_ties(cached_warehouse, tiny
         monkeypatch.setattr(loading, "_cuda_lacks_bf16", lambda: True)  # a GPU whose auto is fp16:
         with pytest.raises(ZsbrError, match="fp32 and bf16: choose one with --dtype"):  # neither cached one
             cache_dtype(con, "demo", *keys, device="cuda")
-    models = ["--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"], "--warehouse", str(cached_warehouse.root)]
+    models = [
+        "--detector",
+        tiny_models["owlvit"],
+        "--clip",
+        tiny_models["clip"],
+        "--warehouse",
+        str(cached_warehouse.root),
+    ]
     assert main(["retrieve", "nut_assembly", "--dataset", "demo", "--dtype", "bf16", *models]) == 0
     assert ":bf16" in capsys.readouterr().out

@@ -67,32 +67,49 @@ def _unit(rng, n: int, dim: int) -> np.ndarray:
 def chunk_rows(rng, start: int, m: int, detector, clip) -> dict[str, pa.Table]:
     """Cache rows of frames start .. start + m (one per episode, step 49), as the mapper makes them."""
     episodes = [f"ep_{i:05d}" for i in range(start, start + m)]
-    frame_key = {"dataset": [DATASET] * m, "episode_id": episodes, "step_index": np.full(m, 49, np.int32),
-                 "camera": [CAMERA] * m}
+    frame_key = {
+        "dataset": [DATASET] * m,
+        "episode_id": episodes,
+        "step_index": np.full(m, 49, np.int32),
+        "camera": [CAMERA] * m,
+    }
 
     def per(k: int) -> dict:
-        return {name: pa.array(np.repeat(np.asarray(v, dtype=np.int32 if name == "step_index" else object), k))
-                for name, v in frame_key.items()}
+        return {
+            name: pa.array(np.repeat(np.asarray(v, dtype=np.int32 if name == "step_index" else object), k))
+            for name, v in frame_key.items()
+        }
 
     n = m * BOXES
     ranks = np.tile(np.arange(BOXES, dtype=np.int32), m)
-    boxes = pa.table({
-        **per(BOXES), "detector_key": [detector.model_key] * n, "rank": ranks, "patch_index": ranks,
-        "box_cxcywh": _vectors(np.tile(np.float32([[0.5, 0.5, 0.2, 0.2]]), (n, 1))),
-        "box_xyxy": _vectors(np.tile(np.float32([[34, 34, 50, 50]]), (n, 1))),
-        "objectness": pa.nulls(n, pa.float32()),
-        "logit_shift": rng.normal(-8.0, 3.0, n).astype(np.float32),
-        "logit_scale": rng.uniform(0.5, 2.0, n).astype(np.float32),
-        "class_embed": _vectors(_unit(rng, n, detector.embed_dim)),
-    })
+    boxes = pa.table(
+        {
+            **per(BOXES),
+            "detector_key": [detector.model_key] * n,
+            "rank": ranks,
+            "patch_index": ranks,
+            "box_cxcywh": _vectors(np.tile(np.float32([[0.5, 0.5, 0.2, 0.2]]), (n, 1))),
+            "box_xyxy": _vectors(np.tile(np.float32([[34, 34, 50, 50]]), (n, 1))),
+            "objectness": pa.nulls(n, pa.float32()),
+            "logit_shift": rng.normal(-8.0, 3.0, n).astype(np.float32),
+            "logit_scale": rng.uniform(0.5, 2.0, n).astype(np.float32),
+            "class_embed": _vectors(_unit(rng, n, detector.embed_dim)),
+        }
+    )
     n = m * CROPS
-    crops = pa.table({
-        **per(CROPS), "detector_key": [detector.model_key] * n, "rank": np.tile(np.arange(CROPS, dtype=np.int32), m),
-        "clip_key": [clip.model_key] * n,
-        "crop_xyxy": _vectors(np.tile(np.int32([[34, 34, 50, 50]]), (n, 1))),
-        "image_embed": _vectors(_unit(rng, n, clip.embed_dim)),
-    })
-    frames = pa.table({**per(1), "clip_key": [clip.model_key] * m, "image_embed": _vectors(_unit(rng, m, clip.embed_dim))})
+    crops = pa.table(
+        {
+            **per(CROPS),
+            "detector_key": [detector.model_key] * n,
+            "rank": np.tile(np.arange(CROPS, dtype=np.int32), m),
+            "clip_key": [clip.model_key] * n,
+            "crop_xyxy": _vectors(np.tile(np.int32([[34, 34, 50, 50]]), (n, 1))),
+            "image_embed": _vectors(_unit(rng, n, clip.embed_dim)),
+        }
+    )
+    frames = pa.table(
+        {**per(1), "clip_key": [clip.model_key] * m, "image_embed": _vectors(_unit(rng, m, clip.embed_dim))}
+    )
     return {"boxes": boxes, "crops": crops, "frame_embeds": frames}
 
 
@@ -112,9 +129,30 @@ def build_warehouse(root: Path, frames: int, detector, clip, tiny_models) -> War
     with db.write(warehouse) as con:
         register(con, detector, clip)
         con.execute("CHECKPOINT")
-    assert main(["task", "add", TASK, "--detect", "wooden peg", "--success", "wooden square nut on wooden rod",
-                 "--failure", "wooden rod", "--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"],
-                 "--no-detection-rule", "whole_image", "--warehouse", str(warehouse.root)]) == 0
+    assert (
+        main(
+            [
+                "task",
+                "add",
+                TASK,
+                "--detect",
+                "wooden peg",
+                "--success",
+                "wooden square nut on wooden rod",
+                "--failure",
+                "wooden rod",
+                "--detector",
+                tiny_models["owlvit"],
+                "--clip",
+                tiny_models["clip"],
+                "--no-detection-rule",
+                "whole_image",
+                "--warehouse",
+                str(warehouse.root),
+            ]
+        )
+        == 0
+    )
     return warehouse
 
 
@@ -126,12 +164,28 @@ def retrieve_peak(warehouse: Warehouse, tiny_models, log: Path) -> tuple[int, st
     a child of this test process would report at least this process's own peak, which grows with
     the cache this test built.
     """
-    command = [str(ZSBR), "retrieve", TASK, "--dataset", DATASET, "--warehouse", str(warehouse.root),
-               "--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"]]
+    command = [
+        str(ZSBR),
+        "retrieve",
+        TASK,
+        "--dataset",
+        DATASET,
+        "--warehouse",
+        str(warehouse.root),
+        "--detector",
+        tiny_models["owlvit"],
+        "--clip",
+        tiny_models["clip"],
+    ]
     report = log.with_suffix(".rusage")
     with open(log, "wb") as out:
-        subprocess.run([sys.executable, "-S", "-c", _LAUNCHER, str(report), *command], stdout=out, stderr=out,
-                       check=True, timeout=600)
+        subprocess.run(
+            [sys.executable, "-S", "-c", _LAUNCHER, str(report), *command],
+            stdout=out,
+            stderr=out,
+            check=True,
+            timeout=600,
+        )
     code, max_rss_kb, launcher_kb = (int(x) for x in report.read_text().split())
     assert launcher_kb < 100_000, launcher_kb  # the launcher itself stays small (its peak bounds the child's floor)
     return code, log.read_text(), max_rss_kb * 1024  # ru_maxrss is in KB on Linux
@@ -158,12 +212,18 @@ def test_retrieve_peak_memory_does_not_grow_with_the_cache(tmp_path, tiny_models
             assert "these scores are meaningless" in output, output  # the registered tiny models
             runs.append(peak)
         with db.read(warehouse) as con:
-            assert con.execute("SELECT count(*) FROM retrievals WHERE task = ? AND dataset = ?",
-                               [TASK, DATASET]).fetchall()[0][0] == frames
+            assert (
+                con.execute(
+                    "SELECT count(*) FROM retrievals WHERE task = ? AND dataset = ?", [TASK, DATASET]
+                ).fetchall()[0][0]
+                == frames
+            )
             assert con.execute("SELECT count(*) FROM frame_scores WHERE task = ?", [TASK]).fetchall()[0][0] == frames
         peaks[frames] = min(runs)
-        print(f"{frames} frames: vectors {vector_bytes[frames] / 2**20:.1f} MB on disk, "
-              f"peak RSS {[f'{p / 2**20:.0f}' for p in runs]} MB")
+        print(
+            f"{frames} frames: vectors {vector_bytes[frames] / 2**20:.1f} MB on disk, "
+            f"peak RSS {[f'{p / 2**20:.0f}' for p in runs]} MB"
+        )
     assert vector_bytes[LARGE] == LARGE * (BOXES * detector.embed_dim + (CROPS + 1) * clip.embed_dim) * 4
     growth = (peaks[LARGE] - peaks[SMALL]) / 2**20
     bound = (vector_bytes[LARGE] - vector_bytes[SMALL]) / 2**20  # the vectors the larger cache adds

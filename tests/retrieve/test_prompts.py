@@ -26,15 +26,24 @@ def test_each_text_is_embedded_once_per_model(con, tiny):
     assert embed_prompts(con, clip.model_key, ["a tray", "a red can", "a bin"], encode) == 1
     assert embed_prompts(con, clip.model_key, ["a bin"], encode) == 0
     assert calls == [["a red can", "a tray"], ["a bin"]]
-    stored = dict(con.execute("SELECT text, text_embed FROM prompts WHERE model_key = $k", {"k": clip.model_key}).fetchall())
+    stored = dict(
+        con.execute("SELECT text, text_embed FROM prompts WHERE model_key = $k", {"k": clip.model_key}).fetchall()
+    )
     # Alone or in a padded batch, a text embeds the same up to float rounding.
     np.testing.assert_allclose(np.float32(stored["a tray"]), clip.embed_texts(["a tray"])[0], atol=1e-6)
 
 
 def test_ensembles_are_the_renormalised_mean_and_single_prompts_stay_exact(con, tiny, tiny_models):
     detector, clip = tiny["owlvit"], tiny["clip"]
-    task = Task("ensemble", ("wooden peg", "a peg", "peg"), ("nut on rod",), ("rod", "a rod"),
-                tiny_models["owlvit"], tiny_models["clip"], 0.1)
+    task = Task(
+        "ensemble",
+        ("wooden peg", "a peg", "peg"),
+        ("nut on rod",),
+        ("rod", "a rod"),
+        tiny_models["owlvit"],
+        tiny_models["clip"],
+        0.1,
+    )
     add_task(con, task)
     embed_task_prompts(con, task, detector, clip)
     rows = {
@@ -57,7 +66,9 @@ def test_a_role_with_a_prompt_not_yet_embedded_has_no_query(con, tiny, tiny_mode
     clip = tiny["clip"]
     add_task(con, Task("partial", ("peg",), ("s1", "s2"), ("f",), tiny_models["owlvit"], tiny_models["clip"], 0.1))
     embed_prompts(con, clip.model_key, ["s1", "f"], clip.embed_texts)
-    roles = [r[0] for r in con.execute("SELECT role FROM task_prompt_embeds WHERE task = 'partial' ORDER BY role").fetchall()]
+    roles = [
+        r[0] for r in con.execute("SELECT role FROM task_prompt_embeds WHERE task = 'partial' ORDER BY role").fetchall()
+    ]
     assert roles == ["failure"]
 
 
@@ -74,8 +85,15 @@ def test_a_new_task_runs_text_encoders_only_and_only_once(con, tiny, tiny_models
         for module in modules
     ]
     try:
-        task = Task("fresh", ("a gripper",), ("gripper holds a nut",), ("empty gripper",),
-                    tiny_models["owlvit"], tiny_models["clip"], 0.1)
+        task = Task(
+            "fresh",
+            ("a gripper",),
+            ("gripper holds a nut",),
+            ("empty gripper",),
+            tiny_models["owlvit"],
+            tiny_models["clip"],
+            0.1,
+        )
         add_task(con, task)
         first = retrieve(con, task, RetrieveConfig("fresh", "demo", skip_incomplete=True), detector, clip)
         assert passes == {"image": 0, "text": 2} and first.count_prompts_embedded == 3

@@ -51,8 +51,11 @@ def slow_way(detector, clip, image: Image.Image, prompts: tuple[str, str, str]) 
     best = int(logits.argmax())
     cx, cy, w, h = outputs.pred_boxes[0, best].numpy()
     width, height = image.size  # the fixture frames are square: no padding to undo
-    box = np.clip([(cx - w / 2) * width, (cy - h / 2) * height, (cx + w / 2) * width, (cy + h / 2) * height],
-                  0, [width, height, width, height])
+    box = np.clip(
+        [(cx - w / 2) * width, (cy - h / 2) * height, (cx + w / 2) * width, (cy + h / 2) * height],
+        0,
+        [width, height, width, height],
+    )
     crop = image.crop(crop_window(box.tolist(), width, height))
     clip_inputs = clip.processor(text=[success, failure], images=crop, return_tensors="pt", padding=True)
     clip_outputs = clip.model(**clip_inputs)
@@ -79,8 +82,15 @@ def test_sql_decisions_match_the_slow_way(con, cached_warehouse, tiny, tiny_mode
     for seed, threshold in enumerate((1.0, 0.1, 1.0)):
         prompts = random_prompts(seed)
         live = {episode: slow_way(detector, clip, image, prompts) for episode, image in frames.items()}
-        task = Task(f"ref_{family}_{seed}", (prompts[0],), (prompts[1],), (prompts[2],),
-                    tiny_models[family], tiny_models["clip"], threshold)
+        task = Task(
+            f"ref_{family}_{seed}",
+            (prompts[0],),
+            (prompts[1],),
+            (prompts[2],),
+            tiny_models[family],
+            tiny_models["clip"],
+            threshold,
+        )
         add_task(con, task)
         config = RetrieveConfig(task.name, "demo", skip_incomplete=True)
         retrieve(con, task, config, detector, clip)

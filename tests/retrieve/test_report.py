@@ -19,8 +19,14 @@ from zsbr.cli import main
 from zsbr.storage import db
 
 CHROMIUM_FLAGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-    "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-default-apps",
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-default-apps",
 ]
 
 
@@ -90,8 +96,10 @@ def test_report_shows_the_written_decisions_and_renders_in_chromium(cached_wareh
     assert main(["report", "nut_assembly", "--dataset", "demo", "--out", str(out), "--gallery", "2", *root]) == 0
 
     with db.read(cached_warehouse) as con:
-        margins = con.execute("SELECT episode_id, margin FROM retrievals WHERE task = 'nut_assembly' "
-                              "AND dataset = 'demo' AND margin IS NOT NULL ORDER BY margin DESC").fetchall()
+        margins = con.execute(
+            "SELECT episode_id, margin FROM retrievals WHERE task = 'nut_assembly' "
+            "AND dataset = 'demo' AND margin IS NOT NULL ORDER BY margin DESC"
+        ).fetchall()
     dom = parse(out.read_text())
     assert dom.all("title")[0].all_text() == "zsbr retrieval: nut_assembly on demo"
     assert dom.all("p", "warning")[0].all_text().startswith("Tiny random-weight models")
@@ -108,8 +116,12 @@ def test_report_shows_the_written_decisions_and_renders_in_chromium(cached_wareh
     bars = [rect.all("title")[0].all_text() for rect in dom.all("svg")[0].all("rect") if rect.all("title")]
     assert sum(int(re.match(r"\w+: (\d+) in", bar).group(1)) for bar in bars) == len(margins)
     # Self-contained: every image is inline, and every inline image is a PNG that decodes.
-    sources = [e.attrs[a] for e in dom.all("img") + dom.all("link") + dom.all("script") for a in ("src", "href")
-               if a in e.attrs]
+    sources = [
+        e.attrs[a]
+        for e in dom.all("img") + dom.all("link") + dom.all("script")
+        for a in ("src", "href")
+        if a in e.attrs
+    ]
     assert len(dom.all("img")) >= 4 and len(sources) == len(dom.all("img"))
     for source in sources:
         assert source.startswith("data:image/png;base64,"), source[:40]
@@ -118,7 +130,9 @@ def test_report_shows_the_written_decisions_and_renders_in_chromium(cached_wareh
     shot = tmp_path / "shot.png"
     result = subprocess.run(
         [chromium, *CHROMIUM_FLAGS, f"--screenshot={shot}", "--window-size=1200,2400", out.as_uri()],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert result.returncode == 0, result.stderr[-2000:]
     pixels = np.asarray(Image.open(shot).convert("RGB"))
@@ -128,7 +142,17 @@ def test_report_shows_the_written_decisions_and_renders_in_chromium(cached_wareh
 
 
 def test_report_before_retrieve_is_a_user_error(cached_warehouse, tmp_path, capsys):
-    code = main(["report", "nut_assembly", "--dataset", "demo", "--out", str(tmp_path / "x.html"),
-                 "--warehouse", str(cached_warehouse.root)])
+    code = main(
+        [
+            "report",
+            "nut_assembly",
+            "--dataset",
+            "demo",
+            "--out",
+            str(tmp_path / "x.html"),
+            "--warehouse",
+            str(cached_warehouse.root),
+        ]
+    )
     assert code == 2
     assert "run `zsbr retrieve` first" in capsys.readouterr().err

@@ -48,8 +48,23 @@ def test_the_report_shows_the_written_decision_after_the_task_changes(cached_war
     models = {"detector": tiny_models["owlvit"], "clip": tiny_models["clip"]}
     with db.write(cached_warehouse) as con:  # threshold 0: every frame's object is found
         add_task(con, Task("peg", ("wooden peg",), ("nut on peg",), ("bare peg",), threshold=0.0, **models))
-    assert main(["retrieve", "peg", "--dataset", "demo", "--skip-incomplete", "--detector", models["detector"],
-                 "--clip", models["clip"], *root]) == 0
+    assert (
+        main(
+            [
+                "retrieve",
+                "peg",
+                "--dataset",
+                "demo",
+                "--skip-incomplete",
+                "--detector",
+                models["detector"],
+                "--clip",
+                models["clip"],
+                *root,
+            ]
+        )
+        == 0
+    )
     with db.read(cached_warehouse) as con:
         written = {
             episode: (step, margin, detected)
@@ -59,16 +74,20 @@ def test_the_report_shows_the_written_decision_after_the_task_changes(cached_war
         }
     assert written and all(detected for _, _, detected in written.values())
 
-    changed = Task("peg", ("gripper",), ("open gripper",), ("closed gripper",), threshold=0.5, frame_rule="max",
-                   **models)
+    changed = Task(
+        "peg", ("gripper",), ("open gripper",), ("closed gripper",), threshold=0.5, frame_rule="max", **models
+    )
     with db.write(cached_warehouse) as con:
         add_task(con, changed, replace=True)
         embed_task_prompts(con, changed, tiny["owlvit"], tiny["clip"])
         score_cached(con, "peg")  # the views as the changed task scores the cache
-        live = dict(con.execute(
-            "SELECT episode_id, margin FROM task_episode_scores WHERE task = 'peg' AND dataset = 'demo' "
-            "AND detector_key = $key", {"key": tiny["owlvit"].model_key}
-        ).fetchall())
+        live = dict(
+            con.execute(
+                "SELECT episode_id, margin FROM task_episode_scores WHERE task = 'peg' AND dataset = 'demo' "
+                "AND detector_key = $key",
+                {"key": tiny["owlvit"].model_key},
+            ).fetchall()
+        )
     assert set(live) == set(written)  # the live views now decide otherwise
     assert all(abs(live[e] - written[e][1]) > 1e-6 for e in written if live[e] is not None)
 

@@ -30,7 +30,8 @@ def _unit(rng, n: int) -> np.ndarray:
 
 def _key(frames: list[tuple[str, int]], repeat: int) -> dict:
     return {
-        "dataset": ["d"] * (len(frames) * repeat), "camera": ["cam"] * (len(frames) * repeat),
+        "dataset": ["d"] * (len(frames) * repeat),
+        "camera": ["cam"] * (len(frames) * repeat),
         "episode_id": [e for e, _ in frames for _ in range(repeat)],
         "step_index": pa.array([s for _, s in frames for _ in range(repeat)], pa.int32()),
     }
@@ -43,23 +44,43 @@ def write_cache(warehouse: Warehouse, rng, vector_dtype: str) -> dict:
     reference = {"class": {}, "shift": {}, "scale": {}, "crop": {}, "whole": {}}
     for part in (range(0, 3), range(3, BOXES)):
         n = len(frames) * len(part)
-        class_embed, shift, scale = _unit(rng, n), rng.normal(0, 2, n).astype(np.float32), rng.uniform(0.5, 2, n).astype(np.float32)
+        class_embed, shift, scale = (
+            _unit(rng, n),
+            rng.normal(0, 2, n).astype(np.float32),
+            rng.uniform(0.5, 2, n).astype(np.float32),
+        )
         ranks = [r for _ in frames for r in part]
-        boxes = pa.table({
-            **_key(frames, len(part)), "detector_key": [DETECTOR] * n, "rank": pa.array(ranks, pa.int32()),
-            "patch_index": pa.array(ranks, pa.int32()), "box_cxcywh": _vectors(np.full((n, 4), 0.5, np.float32)),
-            "box_xyxy": _vectors(np.full((n, 4), 1.0, np.float32)), "objectness": pa.nulls(n, pa.float32()),
-            "logit_shift": shift, "logit_scale": scale, "class_embed": _vectors(class_embed),
-        })
+        boxes = pa.table(
+            {
+                **_key(frames, len(part)),
+                "detector_key": [DETECTOR] * n,
+                "rank": pa.array(ranks, pa.int32()),
+                "patch_index": pa.array(ranks, pa.int32()),
+                "box_cxcywh": _vectors(np.full((n, 4), 0.5, np.float32)),
+                "box_xyxy": _vectors(np.full((n, 4), 1.0, np.float32)),
+                "objectness": pa.nulls(n, pa.float32()),
+                "logit_shift": shift,
+                "logit_scale": scale,
+                "class_embed": _vectors(class_embed),
+            }
+        )
         tables = {"boxes": boxes}
         if part.start == 0:
             m = len(frames) * CROPS
             crop_embed, whole = _unit(rng, m), _unit(rng, len(frames))
-            tables["crops"] = pa.table({
-                **_key(frames, CROPS), "detector_key": [DETECTOR] * m, "rank": pa.array(ranks, pa.int32()),
-                "clip_key": [CLIP] * m, "crop_xyxy": _vectors(np.ones((m, 4), np.int32)), "image_embed": _vectors(crop_embed),
-            })
-            tables["frame_embeds"] = pa.table({**_key(frames, 1), "clip_key": [CLIP] * len(frames), "image_embed": _vectors(whole)})
+            tables["crops"] = pa.table(
+                {
+                    **_key(frames, CROPS),
+                    "detector_key": [DETECTOR] * m,
+                    "rank": pa.array(ranks, pa.int32()),
+                    "clip_key": [CLIP] * m,
+                    "crop_xyxy": _vectors(np.ones((m, 4), np.int32)),
+                    "image_embed": _vectors(crop_embed),
+                }
+            )
+            tables["frame_embeds"] = pa.table(
+                {**_key(frames, 1), "clip_key": [CLIP] * len(frames), "image_embed": _vectors(whole)}
+            )
             for i, frame in enumerate(frames):
                 reference["whole"][frame] = whole[i]
                 for j, r in enumerate(part):
@@ -79,12 +100,16 @@ def write_cache(warehouse: Warehouse, rng, vector_dtype: str) -> dict:
 def register_prompts(con, rng, texts: dict[str, str]) -> dict:
     now = datetime.now(UTC)
     for key, kind in ((DETECTOR, "detector"), (CLIP, "clip")):
-        con.execute("INSERT INTO models VALUES (?, ?, 'test', 'test', 'sha', 'fp32', ?, 32, true, ?)", [key, kind, DIM, now])
+        con.execute(
+            "INSERT INTO models VALUES (?, ?, 'test', 'test', 'sha', 'fp32', ?, 32, true, ?)", [key, kind, DIM, now]
+        )
     embeds = {}
     for role, text in texts.items():
         embeds[role] = _unit(rng, 1)[0]
-        con.execute("INSERT INTO prompts VALUES (?, ?, ?, ?)", [DETECTOR if role == "detect" else CLIP, text,
-                                                               embeds[role].tolist(), now])
+        con.execute(
+            "INSERT INTO prompts VALUES (?, ?, ?, ?)",
+            [DETECTOR if role == "detect" else CLIP, text, embeds[role].tolist(), now],
+        )
     return embeds
 
 
@@ -102,12 +127,18 @@ def reference_scores(ref: dict, embeds: dict, vector_dtype: str) -> dict:
     margin_direction = embeds["success"].astype(np.float64) - embeds["failure"]
     out = {}
     for frame in ref["frames"]:
-        logits = [(r(ref["class"][(*frame, k)]) @ embeds["detect"] + ref["shift"][(*frame, k)]) * ref["scale"][(*frame, k)]
-                  for k in range(BOXES)]
+        logits = [
+            (r(ref["class"][(*frame, k)]) @ embeds["detect"] + ref["shift"][(*frame, k)]) * ref["scale"][(*frame, k)]
+            for k in range(BOXES)
+        ]
         best = int(np.argmax(logits))
         crop = ref["crop"].get((*frame, best))
-        out[frame] = (best, logits[best], None if crop is None else r(crop) @ margin_direction,
-                      r(ref["whole"][frame]) @ margin_direction)
+        out[frame] = (
+            best,
+            logits[best],
+            None if crop is None else r(crop) @ margin_direction,
+            r(ref["whole"][frame]) @ margin_direction,
+        )
     return out
 
 
@@ -119,12 +150,27 @@ def test_frame_scores_equal_a_numpy_reference(tmp_path, vector_dtype):
     texts = {"detect": "peg", "success": "nut on peg", "failure": "bare peg"}
     with db.write(warehouse) as con:
         embeds = register_prompts(con, rng, texts)
-        add_task(con, Task("t", ("peg",), ("nut on peg",), ("bare peg",), "test", "test", threshold=0.5,
-                           no_detection_rule="whole_image"))
+        add_task(
+            con,
+            Task(
+                "t",
+                ("peg",),
+                ("nut on peg",),
+                ("bare peg",),
+                "test",
+                "test",
+                threshold=0.5,
+                no_detection_rule="whole_image",
+            ),
+        )
         assert score_cached(con, "t") == 1
-        got = {(e, s): row for e, s, *row in con.execute(
-            "SELECT episode_id, step_index, rank, logit, margin, is_whole_image, is_crop_cached, count_candidates "
-            "FROM task_frame_scores WHERE task = 't'").fetchall()}
+        got = {
+            (e, s): row
+            for e, s, *row in con.execute(
+                "SELECT episode_id, step_index, rank, logit, margin, is_whole_image, is_crop_cached, count_candidates "
+                "FROM task_frame_scores WHERE task = 't'"
+            ).fetchall()
+        }
     expected = reference_scores(ref, embeds, vector_dtype)
     assert set(got) == set(expected)
     assert {row[0] >= CROPS for row in got.values()} == {True, False}  # some best boxes have no crop
@@ -152,7 +198,11 @@ def test_best_boxes_and_lookup_equal_brute_force_in_any_order():
             assert b == mine.max() and logit[(frame_id == f) & (rank == r)][0] == b
             if order is not shuffled:
                 assert r == int(np.argmax(mine))  # ties: the first rank in commit order
-    cached = {"frame_id": frame_id[shuffled][::2], "rank": rank[shuffled][::2], "vector_id": np.arange(100, dtype=np.int64)}
+    cached = {
+        "frame_id": frame_id[shuffled][::2],
+        "rank": rank[shuffled][::2],
+        "vector_id": np.arange(100, dtype=np.int64),
+    }
     ids = lookup(cached, frame_id, rank)
     for f, r, found in zip(frame_id, rank, ids):
         hit = np.flatnonzero((cached["frame_id"] == f) & (cached["rank"] == r))

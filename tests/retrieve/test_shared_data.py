@@ -58,8 +58,10 @@ MARGIN_TIE = 1e-5
 def shared(*paths: Path) -> None:
     for path in paths:
         if not path.exists():
-            pytest.skip(f"{path} is absent: the real datasets live in ../shared/data beside the repository "
-                        "(/work/shared/data/README.md)")
+            pytest.skip(
+                f"{path} is absent: the real datasets live in ../shared/data beside the repository "
+                "(/work/shared/data/README.md)"
+            )
 
 
 BRIDGE_FILE, G1_FILE = BRIDGE / "dataset_info.json", G1 / "meta" / "info.json"
@@ -77,15 +79,34 @@ def shared_cache(tmp_path_factory, tiny_models):
     if BRIDGE_FILE.exists():
         ingest_file(warehouse, BRIDGE, "bridge", fmt="rlds")
         configs += [
-            EmbedConfig("bridge", detector=tiny_models["owlvit"], clip=clip, camera="image_0", frames="all",
-                        dtype="fp32", top_k=TOP_K, k_crop=K_CROP),
-            EmbedConfig("bridge", detector=tiny_models["owlv2"], clip=clip, camera="image_0", frames="last",
-                        dtype="fp32", top_k=TOP_K, k_crop=K_CROP),
+            EmbedConfig(
+                "bridge",
+                detector=tiny_models["owlvit"],
+                clip=clip,
+                camera="image_0",
+                frames="all",
+                dtype="fp32",
+                top_k=TOP_K,
+                k_crop=K_CROP,
+            ),
+            EmbedConfig(
+                "bridge",
+                detector=tiny_models["owlv2"],
+                clip=clip,
+                camera="image_0",
+                frames="last",
+                dtype="fp32",
+                top_k=TOP_K,
+                k_crop=K_CROP,
+            ),
         ]
     if G1_FILE.exists():
         ingest_file(warehouse, G1, "g1", fmt="lerobot", frames="stride:60", skip_missing_videos=True)
-        configs.append(EmbedConfig("g1", detector=tiny_models["owlvit"], clip=clip, frames="all", dtype="fp32",
-                                   top_k=TOP_K, k_crop=K_CROP))
+        configs.append(
+            EmbedConfig(
+                "g1", detector=tiny_models["owlvit"], clip=clip, frames="all", dtype="fp32", top_k=TOP_K, k_crop=K_CROP
+            )
+        )
     for config in configs:
         run_embed(warehouse, config, progress=False)
     return warehouse
@@ -109,9 +130,7 @@ def run_task(con, warehouse, task: Task, dataset: str, detector, clip):
 
 
 def prompt_vectors(con, task: str, detector_key: str, clip_key: str) -> dict[str, np.ndarray]:
-    rows = con.execute(
-        "SELECT role, model_key, embed FROM task_prompt_embeds WHERE task = $t", {"t": task}
-    ).fetchall()
+    rows = con.execute("SELECT role, model_key, embed FROM task_prompt_embeds WHERE task = $t", {"t": task}).fetchall()
     wanted = {"detect": detector_key, "success": clip_key, "failure": clip_key}
     found = {role: np.asarray(embed, np.float64) for role, key, embed in rows if wanted[role] == key}
     assert set(found) == set(wanted), f"task {task}: prompt embeddings {sorted(found)}"
@@ -130,7 +149,7 @@ def reference(con, task: Task, dataset: str, camera: str, detector_key: str, cli
     step_index, rank, and `ambiguous` (a tie within rounding somewhere on its way)."""
     q = prompt_vectors(con, task.name, detector_key, clip_key)
     direction = q["success"] - q["failure"]
-    (margin_embed,), = con.execute(
+    ((margin_embed,),) = con.execute(
         "SELECT margin_embed FROM task_clip_prompts WHERE task = $t AND clip_key = $k",
         {"t": task.name, "k": clip_key},
     ).fetchall()
@@ -140,17 +159,23 @@ def reference(con, task: Task, dataset: str, camera: str, detector_key: str, cli
     boxes, class_embeds = cache_rows(con, "boxes", **frame, detector_key=detector_key)
     crops, crop_embeds = cache_rows(con, "crops", **frame, detector_key=detector_key, clip_key=clip_key)
     wholes, whole_embeds = cache_rows(con, "frame_embeds", **frame, clip_key=clip_key)
-    crop_at = {(e, s, r): i for i, (e, s, r) in enumerate(zip(
-        crops["episode_id"].to_pylist(), crops["step_index"].to_pylist(), crops["rank"].to_pylist()))}
-    whole_at = {(e, s): i for i, (e, s) in enumerate(zip(
-        wholes["episode_id"].to_pylist(), wholes["step_index"].to_pylist()))}
+    crop_at = {
+        (e, s, r): i
+        for i, (e, s, r) in enumerate(
+            zip(crops["episode_id"].to_pylist(), crops["step_index"].to_pylist(), crops["rank"].to_pylist())
+        )
+    }
+    whole_at = {
+        (e, s): i for i, (e, s) in enumerate(zip(wholes["episode_id"].to_pylist(), wholes["step_index"].to_pylist()))
+    }
 
     shift = boxes["logit_shift"].to_numpy().astype(np.float64)
     scale = boxes["logit_scale"].to_numpy().astype(np.float64)
     logits = (class_embeds @ q["detect"] + shift) * scale
     frames: dict[tuple[str, int], list[tuple[float, int]]] = {}
-    for episode, step, rank, logit in zip(boxes["episode_id"].to_pylist(), boxes["step_index"].to_pylist(),
-                                          boxes["rank"].to_pylist(), logits):
+    for episode, step, rank, logit in zip(
+        boxes["episode_id"].to_pylist(), boxes["step_index"].to_pylist(), boxes["rank"].to_pylist(), logits
+    ):
         frames.setdefault((episode, step), []).append((float(logit), rank))
 
     aggregation = ScoreAggregation.parse(task.frame_rule)
@@ -202,7 +227,8 @@ def reference(con, task: Task, dataset: str, camera: str, detector_key: str, cli
 def written(con, task: str) -> dict:
     rows = con.execute(
         "SELECT episode_id, retrieved, detected, margin, step_index, rank, detector_key, clip_key, camera "
-        "FROM retrievals WHERE task = $t", {"t": task},
+        "FROM retrievals WHERE task = $t",
+        {"t": task},
     ).fetchall()
     names = ("retrieved", "detected", "margin", "step_index", "rank", "detector_key", "clip_key", "camera")
     return {row[0]: dict(zip(names, row[1:])) for row in rows}
@@ -228,8 +254,11 @@ def check_task(con, warehouse, task: Task, dataset: str, camera: str, detector, 
         for name in ("retrieved", "detected", "step_index", "rank"):
             assert row[name] == ref[name], f"{task.name} {episode}: {name} {row[name]} != {ref[name]}"
     assert ambiguous <= max(1, len(expected) // 10), f"{ambiguous} of {len(expected)} episodes tie within rounding"
-    return {"episodes": len(expected), "retrieved": sum(r["retrieved"] for r in actual.values()),
-            "detected": sum(r["detected"] for r in actual.values())}
+    return {
+        "episodes": len(expected),
+        "retrieved": sum(r["retrieved"] for r in actual.values()),
+        "detected": sum(r["detected"] for r in actual.values()),
+    }
 
 
 def bridge_task(name, tiny_models, detector="owlvit", **rules) -> Task:
@@ -238,8 +267,15 @@ def bridge_task(name, tiny_models, detector="owlvit", **rules) -> Task:
         "success_prompts": (rules.pop("success", "a carrot on a plate"),),
         "failure_prompts": (rules.pop("failure", "yellow bottle"),),
     }
-    return Task(name, **prompts, detector=tiny_models[detector], clip=tiny_models["clip"],
-                threshold=rules.pop("threshold", 0.1), camera="image_0", **rules)
+    return Task(
+        name,
+        **prompts,
+        detector=tiny_models[detector],
+        clip=tiny_models["clip"],
+        threshold=rules.pop("threshold", 0.1),
+        camera="image_0",
+        **rules,
+    )
 
 
 def test_bridge_last_frame(con, shared_cache, tiny, tiny_models):
@@ -259,8 +295,14 @@ def test_bridge_every_frame(con, shared_cache, tiny, tiny_models, rule):
         {"k": tiny["owlvit"].model_key},
     ).fetchall()[0][0]
     assert frames == 250
-    task = bridge_task(f"shared_bridge_{rule.replace(':', '_')}", tiny_models, frame_rule=rule,
-                       detect=("carrot", "a carrot on a plate"), success="peg", failure="drawer")
+    task = bridge_task(
+        f"shared_bridge_{rule.replace(':', '_')}",
+        tiny_models,
+        frame_rule=rule,
+        detect=("carrot", "a carrot on a plate"),
+        success="peg",
+        failure="drawer",
+    )
     counts = check_task(con, shared_cache, task, "bridge", "image_0", tiny["owlvit"], tiny["clip"])
     assert counts["episodes"] == 25 and counts["retrieved"] > 0
 
@@ -269,9 +311,16 @@ def test_bridge_every_frame(con, shared_cache, tiny, tiny_models, rule):
 def test_bridge_owlv2_detection_rules(con, shared_cache, tiny, tiny_models, crop, no_detection_rule):
     """OWLv2 at threshold 0.9 leaves frames undetected: a failure, or the whole frame's margin."""
     shared(BRIDGE_FILE)
-    task = bridge_task(f"shared_bridge_v2_{crop}_{no_detection_rule}", tiny_models, detector="owlv2",
-                       threshold=0.9, success="an empty plate", failure="bin", crop=crop,
-                       no_detection_rule=no_detection_rule)
+    task = bridge_task(
+        f"shared_bridge_v2_{crop}_{no_detection_rule}",
+        tiny_models,
+        detector="owlv2",
+        threshold=0.9,
+        success="an empty plate",
+        failure="bin",
+        crop=crop,
+        no_detection_rule=no_detection_rule,
+    )
     counts = check_task(con, shared_cache, task, "bridge", "image_0", tiny["owlv2"], tiny["clip"])
     assert 0 < counts["detected"] < 25, "threshold 0.9 should leave some episodes undetected"
 
@@ -280,7 +329,15 @@ def test_bridge_owlv2_detection_rules(con, shared_cache, tiny, tiny_models, crop
 def test_g1_missing_videos(con, shared_cache, tiny, tiny_models, rule):
     """Only the episodes whose video exists have frames, so only they get decisions."""
     shared(G1_FILE)
-    task = Task(f"shared_g1_{rule.replace(':', '_')}", ("yellow bottle",), ("a bottle in a hand",),
-                ("a bottle on the table",), tiny_models["owlvit"], tiny_models["clip"], 0.1, frame_rule=rule)
+    task = Task(
+        f"shared_g1_{rule.replace(':', '_')}",
+        ("yellow bottle",),
+        ("a bottle in a hand",),
+        ("a bottle on the table",),
+        tiny_models["owlvit"],
+        tiny_models["clip"],
+        0.1,
+        frame_rule=rule,
+    )
     check_task(con, shared_cache, task, "g1", "cam_high", tiny["owlvit"], tiny["clip"])
     assert set(written(con, task.name)) == G1_WITH_VIDEO

@@ -12,8 +12,15 @@ from zsbr.storage import db
 
 
 def task(**overrides) -> Task:
-    spec = dict(name="peg_right", detect_prompts=("wooden peg",), success_prompts=("nut on rod",),
-                failure_prompts=("wooden rod",), detector="d", clip="c", threshold=0.1)
+    spec = dict(
+        name="peg_right",
+        detect_prompts=("wooden peg",),
+        success_prompts=("nut on rod",),
+        failure_prompts=("wooden rod",),
+        detector="d",
+        clip="c",
+        threshold=0.1,
+    )
     return Task(**{**spec, **overrides})
 
 
@@ -22,7 +29,10 @@ def test_catalog_ships_the_papers_three_tasks():
     assert set(tasks) == {"can_pick", "nut_assembly", "office"}
     nut = tasks["nut_assembly"]
     assert (nut.detect_prompts, nut.success_prompts, nut.failure_prompts) == (
-        ("wooden peg",), ("wooden square nut on wooden rod",), ("wooden rod",))
+        ("wooden peg",),
+        ("wooden square nut on wooden rod",),
+        ("wooden rod",),
+    )
     assert nut.threshold == 0.1 and nut.frame_rule == "last" and nut.origin == "catalog"
     assert tasks["can_pick"].failure_prompts == ("dark drawer",)
     assert "white tray" in catalog.detection_prompts_for_ranking()
@@ -84,9 +94,29 @@ def test_add_replace_and_remove_user_tasks(warehouse):
 
 def test_task_cli(warehouse, capsys):
     root = ["--warehouse", str(warehouse.root)]
-    assert main(["task", "add", "peg_right", "--detect", "wooden peg", "--detect", "peg",
-                 "--success", "wooden square nut on wooden rod", "--failure", "wooden rod",
-                 "--detector", "google/owlv2-base-patch16", "--frame-rule", "max", *root]) == 0
+    assert (
+        main(
+            [
+                "task",
+                "add",
+                "peg_right",
+                "--detect",
+                "wooden peg",
+                "--detect",
+                "peg",
+                "--success",
+                "wooden square nut on wooden rod",
+                "--failure",
+                "wooden rod",
+                "--detector",
+                "google/owlv2-base-patch16",
+                "--frame-rule",
+                "max",
+                *root,
+            ]
+        )
+        == 0
+    )
     assert "added task peg_right" in capsys.readouterr().out
     assert main(["task", "show", "peg_right", *root]) == 0
     shown = capsys.readouterr().out

@@ -117,7 +117,9 @@ def test_an_episode_depends_only_on_seed_and_index(sim_files, replay_envs):
     config = sim_files["configs"]["nut_assembly"]
     env = build_env(replace(config, seed=12345))  # a different env seed must not matter
     try:
-        episode = run_episode(env, envs.sim_task("nut_assembly"), 1, config.seed, config.intent_success(1), config.noise)
+        episode = run_episode(
+            env, envs.sim_task("nut_assembly"), 1, config.seed, config.intent_success(1), config.noise
+        )
     finally:
         env.close()
     with h5py.File(config.out) as file:
@@ -142,7 +144,9 @@ def test_bad_config_is_a_user_error(change, tmp_path):
         GenerateConfig(**options)
 
 
-@pytest.mark.parametrize("fraction, expected", [(0.5, [False, True, False, True]), (0.0, [False] * 4), (1.0, [True] * 4)])
+@pytest.mark.parametrize(
+    "fraction, expected", [(0.5, [False, True, False, True]), (0.0, [False] * 4), (1.0, [True] * 4)]
+)
 def test_intended_successes_follow_the_fraction(tmp_path, fraction, expected):
     config = GenerateConfig(task="can_pick", episodes=4, out=str(tmp_path / "a.hdf5"), success_fraction=fraction)
     assert [config.intent_success(i) for i in range(4)] == expected

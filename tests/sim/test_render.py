@@ -24,7 +24,9 @@ LIVE_STEPS = 12
 def test_frame_rendered_from_state_equals_the_live_frame(tmp_path):
     """Live: the recorder's frames while the scripted policy runs (--camera-obs). From state: a
     fresh env loads the saved model_file, sets each saved state and renders."""
-    config = GenerateConfig(task="can_pick", episodes=1, out=str(tmp_path / "live.hdf5"), camera_obs=("agentview",), camera_size=48)
+    config = GenerateConfig(
+        task="can_pick", episodes=1, out=str(tmp_path / "live.hdf5"), camera_obs=("agentview",), camera_size=48
+    )
     env = build_env(config)
     try:
         env.reset()
@@ -109,8 +111,15 @@ def test_ingest_reads_the_rendered_last_frames(sim_copy, warehouse):
     ).fetchall()
     with h5py.File(path) as file:
         expected = [
-            (f"nut_{name}", file[f"data/{name}"].attrs["num_samples"] - 1, "agentview", 64,
-             file[f"data/{name}"].attrs["num_samples"], "nut_assembly", bool(file[f"data/{name}"].attrs["target"]))
+            (
+                f"nut_{name}",
+                file[f"data/{name}"].attrs["num_samples"] - 1,
+                "agentview",
+                64,
+                file[f"data/{name}"].attrs["num_samples"],
+                "nut_assembly",
+                bool(file[f"data/{name}"].attrs["target"]),
+            )
             for name in ("demo_0", "demo_1")
         ]
     assert rows == expected

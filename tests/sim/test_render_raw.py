@@ -28,10 +28,12 @@ SIZE = 64
 # what robosuite 1.5 cannot take as a 1.0 recording wrote it, changed in the test's own copy of the
 # XML (independently of zsbr.sim.recorded): the Panda's visual meshes and pedestal it no longer
 # ships, cereal.png now a 2-D label rather than a cube map, Wipe's site positions written as lists
-TEST_STAND_INS = ((r"robots/panda/meshes/(link\d)_vis\.stl", r"robots/panda/meshes/\1.stl"),
-                  (r"robots/panda/meshes/pedestal\.stl", "bases/meshes/rethink_mount/pedestal.stl"),
-                  (r'(cereal\.png"[^>]*)type="cube"', r'\1type="2d"'),
-                  (r'"\[0, 0, 0\.005\]"', '"0 0 0.005"'))
+TEST_STAND_INS = (
+    (r"robots/panda/meshes/(link\d)_vis\.stl", r"robots/panda/meshes/\1.stl"),
+    (r"robots/panda/meshes/pedestal\.stl", "bases/meshes/rethink_mount/pedestal.stl"),
+    (r'(cereal\.png"[^>]*)type="cube"', r'\1type="2d"'),
+    (r'"\[0, 0, 0\.005\]"', '"0 0 0.005"'),
+)
 
 
 def raw_demo(tmp_path: Path, task: str, models: bool = True) -> Path:
@@ -104,8 +106,9 @@ def test_a_recorded_scene_renders_as_the_robosuite_env_does():
     from zsbr.sim.recorded import RecordedScene
     from zsbr.sim.render import render_state
 
-    env = envs.make_env(GenerateConfig(task="can_pick", episodes=1, out="unused.hdf5").env_args(), offscreen=True,
-                        camera_obs=False)
+    env = envs.make_env(
+        GenerateConfig(task="can_pick", episodes=1, out="unused.hdf5").env_args(), offscreen=True, camera_obs=False
+    )
     try:
         env.reset()
         for action in np.random.default_rng(0).uniform(-1, 1, (5, env.action_dim)):
@@ -169,18 +172,26 @@ def test_an_asset_found_nowhere_is_refused_by_name(tmp_path, capsys):
 def test_asset_resolution_order(tmp_path):
     """--assets first, then the installed robosuite, then a stand-in; a path's last robosuite/ folder counts."""
     installed, extra = tmp_path / "site" / "robosuite", tmp_path / "old" / "robosuite"
-    for root, name in ((installed, "models/assets/textures/a.png"), (extra, "models/assets/textures/b.png"),
-                       (installed, "models/assets/textures/b.png"), (installed, "models/assets/robots/panda/meshes/link3.stl")):
+    for root, name in (
+        (installed, "models/assets/textures/a.png"),
+        (extra, "models/assets/textures/b.png"),
+        (installed, "models/assets/textures/b.png"),
+        (installed, "models/assets/robots/panda/meshes/link3.stl"),
+    ):
         (root / name).parent.mkdir(parents=True, exist_ok=True)
         (root / name).write_bytes(b"x")
     assets = AssetMap(installed, extra)
     recorded = "/home/someone/robosuite/robosuite/models/assets/arenas/../textures/{}"
-    assert assets.resolve(recorded.format("a.png"), tmp_path) == (installed / "models/assets/textures/a.png",
-                                                                    "models/assets/textures/a.png")
+    assert assets.resolve(recorded.format("a.png"), tmp_path) == (
+        installed / "models/assets/textures/a.png",
+        "models/assets/textures/a.png",
+    )
     assert assets.resolve(recorded.format("b.png"), tmp_path)[0] == extra / "models/assets/textures/b.png"
     mesh = "/Users/x/robosuite/models/assets/robots/panda/meshes/link3_vis.stl"
     assert assets.resolve(mesh, tmp_path)[0] == installed / "models/assets/robots/panda/meshes/link3.stl"
-    assert assets.stand_ins == {"models/assets/robots/panda/meshes/link3_vis.stl": "models/assets/robots/panda/meshes/link3.stl"}
+    assert assets.stand_ins == {
+        "models/assets/robots/panda/meshes/link3_vis.stl": "models/assets/robots/panda/meshes/link3.stl"
+    }
     assert assets.resolve(recorded.format("c.png"), tmp_path) == (None, "models/assets/textures/c.png")
     (tmp_path / "local.png").write_bytes(b"x")
     assert assets.resolve("local.png", tmp_path)[0] == tmp_path / "local.png"
@@ -192,8 +203,24 @@ def test_raw_demo_renders_ingests_embeds_and_retrieves(tmp_path, tiny_models, ca
     models = ["--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"]]
     assert main(["render", str(path), "--size", str(SIZE)]) == 0
     assert main(["ingest", "robomimic", str(path), "--dataset", "raw", *root]) == 0
-    assert main(["task", "add", "cube_lifted", "--detect", "red cube", "--success", "a red cube held above the table",
-                 "--failure", "a red cube on the table", *models, *root]) == 0
+    assert (
+        main(
+            [
+                "task",
+                "add",
+                "cube_lifted",
+                "--detect",
+                "red cube",
+                "--success",
+                "a red cube held above the table",
+                "--failure",
+                "a red cube on the table",
+                *models,
+                *root,
+            ]
+        )
+        == 0
+    )
     assert main(["embed", "--dataset", "raw", *models, "--top-k", "4", "--k-crop", "4", *root]) == 0
     assert main(["retrieve", "cube_lifted", "--dataset", "raw", *root]) == 0
     con = db.connect(Warehouse(tmp_path / "warehouse"), read_only=True)

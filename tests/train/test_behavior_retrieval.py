@@ -34,8 +34,9 @@ TASK_EPISODES = 2
 def generated(tmp_path_factory):
     """Scripted successes of can_pick (the task demos) and nut_assembly episodes (another task)."""
     root = tmp_path_factory.mktemp("behavior_retrieval")
-    task = GenerateConfig(task="can_pick", episodes=TASK_EPISODES, success_fraction=1.0, seed=1000,
-                          out=str(root / "task.hdf5"))
+    task = GenerateConfig(
+        task="can_pick", episodes=TASK_EPISODES, success_fraction=1.0, seed=1000, out=str(root / "task.hdf5")
+    )
     other = GenerateConfig(task="nut_assembly", episodes=1, seed=3, out=str(root / "other.hdf5"))
     for config in (task, other):
         generate(config, progress=False)
@@ -150,12 +151,33 @@ def test_sequences_start_only_at_chosen_steps_and_mix_the_task_share(ingested_lo
 @pytest.mark.sim
 def test_train_cli_runs_behavior_retrieval_and_records_what_it_retrieved(br_warehouse, tmp_path, capsys):
     config = tmp_path / "br.toml"
-    config.write_text("[policy]\nrnn_hidden = 8\n[optim]\nbatch_size = 16\n[run]\nnum_threads = 1\n"
-                      "[behavior_retrieval]\nvae_steps = 30\n")
+    config.write_text(
+        "[policy]\nrnn_hidden = 8\n[optim]\nbatch_size = 16\n[run]\nnum_threads = 1\n"
+        "[behavior_retrieval]\nvae_steps = 30\n"
+    )
     out = tmp_path / "run"
-    assert main(["train", "--warehouse", str(br_warehouse.root), "--dataset", "prior", "--selection",
-                 "behavior_retrieval", "--task-data", "task", "--config", str(config), "--steps", "3",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--warehouse",
+                str(br_warehouse.root),
+                "--dataset",
+                "prior",
+                "--selection",
+                "behavior_retrieval",
+                "--task-data",
+                "task",
+                "--config",
+                str(config),
+                "--steps",
+                "3",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "retrieved" in printed and "of task data 'task'" in printed
     selection = json.loads((out / run_dir.SELECTION_FILE).read_text())
@@ -182,8 +204,23 @@ def test_train_cli_runs_behavior_retrieval_and_records_what_it_retrieved(br_ware
 @pytest.mark.sim
 def test_train_cli_refuses_bad_task_data_in_one_line_writing_nothing(br_warehouse, tmp_path, capsys, options, message):
     out = tmp_path / "run"
-    assert main(["train", "--warehouse", str(br_warehouse.root), "--dataset", "prior", *options, "--steps", "2",
-                 "--out", str(out)]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--warehouse",
+                str(br_warehouse.root),
+                "--dataset",
+                "prior",
+                *options,
+                "--steps",
+                "2",
+                "--out",
+                str(out),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not out.exists() or not any(out.iterdir())
@@ -203,9 +240,13 @@ def test_a_resumed_behavior_retrieval_run_equals_one_run_and_reuses_its_retrieva
 
 
 def test_shipped_config_trains_as_the_short_budget_does():
-    shipped = build_config("p", "behavior_retrieval", task_data="t",
-                           config_path=DEFAULT_CONFIG_PATH.with_name("behavior_retrieval.toml"))
-    short = build_config("p", "behavior_retrieval", task_data="t",
-                         config_path=DEFAULT_CONFIG_PATH.with_name("bc_rnn_gmm_short.toml"))
+    shipped = build_config(
+        "p", "behavior_retrieval", task_data="t", config_path=DEFAULT_CONFIG_PATH.with_name("behavior_retrieval.toml")
+    )
+    short = build_config(
+        "p", "behavior_retrieval", task_data="t", config_path=DEFAULT_CONFIG_PATH.with_name("bc_rnn_gmm_short.toml")
+    )
     assert shipped == short
-    assert dataclasses.asdict(shipped.behavior_retrieval) == dataclasses.asdict(TrainConfig("p", "all").behavior_retrieval)
+    assert dataclasses.asdict(shipped.behavior_retrieval) == dataclasses.asdict(
+        TrainConfig("p", "all").behavior_retrieval
+    )

@@ -23,8 +23,9 @@ SIZE = 16
 
 @pytest.fixture
 def image_data(warehouse, tmp_path):
-    ingest_robomimic(warehouse, tmp_path, DATASET, lengths=LENGTHS, image_size=SIZE,
-                     cameras=("agentview", "robot0_eye_in_hand"))
+    ingest_robomimic(
+        warehouse, tmp_path, DATASET, lengths=LENGTHS, image_size=SIZE, cameras=("agentview", "robot0_eye_in_hand")
+    )
     return warehouse, tmp_path / f"{DATASET}.hdf5"
 
 
@@ -43,10 +44,15 @@ def test_batches_carry_each_steps_stored_frame_padded_like_the_observations(imag
     data = SequenceDataset(reader, selection.num_steps, seq_length=4, batch_size=8, max_resident_steps=30)
     assert data.image_shapes == {"agentview": (SIZE, SIZE, 3), "robot0_eye_in_hand": (SIZE, SIZE, 3)}
     with h5py.File(path) as f:
-        stored = {(f"demo_{i}", tuple(np.asarray(f[f"data/demo_{i}/obs/robot0_eef_pos"][t], np.float32))): (i, t)
-                  for i, n in enumerate(LENGTHS) for t in range(n)}
-        frames = {c: [f[f"data/demo_{i}/obs/{c}_image"][:] for i in range(len(LENGTHS))]
-                  for c in ("agentview", "robot0_eye_in_hand")}
+        stored = {
+            (f"demo_{i}", tuple(np.asarray(f[f"data/demo_{i}/obs/robot0_eef_pos"][t], np.float32))): (i, t)
+            for i, n in enumerate(LENGTHS)
+            for t in range(n)
+        }
+        frames = {
+            c: [f[f"data/demo_{i}/obs/{c}_image"][:] for i in range(len(LENGTHS))]
+            for c in ("agentview", "robot0_eye_in_hand")
+        }
     checked = 0
     for batch in data.epoch(np.random.default_rng(0)):  # streamed: 65 steps in chunks of <= 30
         for b in range(len(batch.obs)):

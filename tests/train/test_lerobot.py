@@ -38,8 +38,10 @@ def test_train_on_lerobot_state_then_evaluate_refuses(warehouse, tmp_path, capsy
     capsys.readouterr()
 
     # the default config's robomimic keys are not in the dataset: one line listing what is
-    assert main(["train", "--dataset", "lr", "--selection", "all", "--out", str(tmp_path / "bad"), "--steps", "1",
-                 *root]) == 2
+    assert (
+        main(["train", "--dataset", "lr", "--selection", "all", "--out", str(tmp_path / "bad"), "--steps", "1", *root])
+        == 2
+    )
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert "has no observation(s) ['robot0_eef_pos'" in err and "'state'" in err and "[data] obs_keys" in err
@@ -47,8 +49,25 @@ def test_train_on_lerobot_state_then_evaluate_refuses(warehouse, tmp_path, capsy
     config = tmp_path / "lerobot.toml"
     config.write_text(CONFIG)
     out = tmp_path / "run"
-    assert main(["train", "--dataset", "lr", "--selection", "success_only", "--config", str(config),
-                 "--out", str(out), "--steps", "40", *root]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--dataset",
+                "lr",
+                "--selection",
+                "success_only",
+                "--config",
+                str(config),
+                "--out",
+                str(out),
+                "--steps",
+                "40",
+                *root,
+            ]
+        )
+        == 0
+    )
     assert "trained success_only on 2 episodes (29 steps)" in capsys.readouterr().out  # odd episodes succeed
     metrics = [json.loads(line) for line in (out / run_dir.METRICS_FILE).read_text().splitlines()]
     losses = [m["loss"] for m in metrics]

@@ -73,8 +73,9 @@ def test_steps_reader_returns_exactly_the_chosen_episodes(ingested_low_dim):
         StepsReader(ingested_low_dim, DATASET, ("robot0_joint_pos",))
 
 
-def test_a_selection_retrieved_by_tiny_models_is_labelled_so_in_the_run_and_in_compare(warehouse, tmp_path, tiny_models,
-                                                                                          capsys):
+def test_a_selection_retrieved_by_tiny_models_is_labelled_so_in_the_run_and_in_compare(
+    warehouse, tmp_path, tiny_models, capsys
+):
     from tests.fixtures.ingested import ingest_robomimic
     from zsbr.cli import main
 
@@ -96,8 +97,25 @@ def test_a_selection_retrieved_by_tiny_models_is_labelled_so_in_the_run_and_in_c
     assert "TINY RANDOM-WEIGHT" in str(selection)
 
     run = tmp_path / "run"
-    assert main(["train", "--dataset", "ret", "--selection", "retrieved", "--task", "nut_assembly", "--out", str(run),
-                 "--steps", "1", *flag]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--dataset",
+                "ret",
+                "--selection",
+                "retrieved",
+                "--task",
+                "nut_assembly",
+                "--out",
+                str(run),
+                "--steps",
+                "1",
+                *flag,
+            ]
+        )
+        == 0
+    )
     assert "WARNING: retrieved with TINY RANDOM-WEIGHT models" in capsys.readouterr().err
     assert main(["compare", str(run)]) == 0
     table = capsys.readouterr().out.splitlines()

@@ -24,15 +24,30 @@ COUNTS = "SELECT (SELECT count(*) FROM episodes), (SELECT count(*) FROM steps), 
 
 
 def ingest_process(warehouse, path, dataset: str) -> subprocess.Popen:
-    command = zsbr_command("ingest", "robomimic", str(path), "--dataset", dataset, "--png-level", "6",
-                           "--warehouse", str(warehouse.root))
+    command = zsbr_command(
+        "ingest", "robomimic", str(path), "--dataset", dataset, "--png-level", "6", "--warehouse", str(warehouse.root)
+    )
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
 def embed_process(warehouse, tiny_models, dataset="demo", frames="all") -> subprocess.Popen:
-    command = zsbr_command("embed", "--warehouse", str(warehouse.root), "--dataset", dataset, "--frames", frames,
-                           "--camera", "agentview",
-                           "--batch-size", "1", "--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"])
+    command = zsbr_command(
+        "embed",
+        "--warehouse",
+        str(warehouse.root),
+        "--dataset",
+        dataset,
+        "--frames",
+        frames,
+        "--camera",
+        "agentview",
+        "--batch-size",
+        "1",
+        "--detector",
+        tiny_models["owlvit"],
+        "--clip",
+        tiny_models["clip"],
+    )
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
@@ -43,8 +58,11 @@ def finish(process: subprocess.Popen, timeout: float = 300) -> str:
 
 
 def dataset_counts(warehouse, dataset: str) -> dict:
-    query = COUNTS.replace("FROM episodes", "FROM episodes WHERE dataset = $d").replace(
-        "FROM steps", "FROM steps WHERE dataset = $d").replace("FROM frames", "FROM frames WHERE dataset = $d")
+    query = (
+        COUNTS.replace("FROM episodes", "FROM episodes WHERE dataset = $d")
+        .replace("FROM steps", "FROM steps WHERE dataset = $d")
+        .replace("FROM frames", "FROM frames WHERE dataset = $d")
+    )
     return dict(zip(("episodes", "steps", "frames"), rows(warehouse, query, {"d": dataset})[0]))
 
 
@@ -182,16 +200,32 @@ def test_kill_9_of_one_writer_loses_nothing_of_the_other(ingested, big_hdf5, tin
     assert dataset_counts(ingested, "big_again") == BIG_COUNTS
     kept = rows(ingested, "SELECT count(*) FROM frame_embeds WHERE dataset = 'big'")[0][0]
     assert committed <= kept < 100
-    rerun = run_zsbr("embed", "--warehouse", str(ingested.root), "--dataset", "big", "--camera", "agentview",
-                     "--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"])
+    rerun = run_zsbr(
+        "embed",
+        "--warehouse",
+        str(ingested.root),
+        "--dataset",
+        "big",
+        "--camera",
+        "agentview",
+        "--detector",
+        tiny_models["owlvit"],
+        "--clip",
+        tiny_models["clip"],
+    )
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     assert f"{kept} already cached, {100 - kept} computed" in rerun.stdout
-    assert rows(ingested, "SELECT count(*), count(DISTINCT episode_id) FROM frame_embeds WHERE dataset = 'big'")[0] == (100, 100)
+    assert rows(ingested, "SELECT count(*), count(DISTINCT episode_id) FROM frame_embeds WHERE dataset = 'big'")[0] == (
+        100,
+        100,
+    )
 
 
 def test_a_reader_waits_for_a_writer_with_a_message_then_gives_up_cleanly(ingested, tmp_path):
     hold = "import duckdb, sys, time; c = duckdb.connect(sys.argv[1]); print('held', flush=True); time.sleep(float(sys.argv[2]))"
-    holder = subprocess.Popen([sys.executable, "-c", hold, str(ingested.db_path), "30"], stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", hold, str(ingested.db_path), "30"], stdout=subprocess.PIPE, text=True
+    )
     try:
         assert holder.stdout.readline() == "held\n"
         refused = run_zsbr("sql", "SELECT 1", "--warehouse", str(ingested.root), "--lock-timeout", "3")
@@ -202,7 +236,9 @@ def test_a_reader_waits_for_a_writer_with_a_message_then_gives_up_cleanly(ingest
     finally:
         holder.kill()
         holder.wait()
-    holder = subprocess.Popen([sys.executable, "-c", hold, str(ingested.db_path), "3"], stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", hold, str(ingested.db_path), "3"], stdout=subprocess.PIPE, text=True
+    )
     assert holder.stdout.readline() == "held\n"
     waited = run_zsbr("sql", "SELECT count(*) FROM episodes", "--warehouse", str(ingested.root), "--format", "csv")
     holder.wait()

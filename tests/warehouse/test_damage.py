@@ -61,10 +61,14 @@ def test_a_truncated_source_file_is_left_out_and_named_and_the_other_datasets_an
     warnings = [line for line in err.splitlines() if "is damaged" in line]
     assert len(warnings) == 1, err  # once per process, however often the views are built
     warning = warnings[0]
-    assert warning.startswith(f"zsbr: warning: {steps} is damaged (truncated") and "dataset other, 2 episodes" in warning
+    assert (
+        warning.startswith(f"zsbr: warning: {steps} is damaged (truncated") and "dataset other, 2 episodes" in warning
+    )
     assert "repair it by re-ingesting: `zsbr ingest robomimic " in warning and "--force" in warning
-    query = ("SELECT dataset, count(*) AS n, (SELECT count(*) FROM steps WHERE dataset = 'other') AS other_steps "
-             "FROM episodes GROUP BY ALL")
+    query = (
+        "SELECT dataset, count(*) AS n, (SELECT count(*) FROM steps WHERE dataset = 'other') AS other_steps "
+        "FROM episodes GROUP BY ALL"
+    )
     rows, err = answer(warehouse, query)
     assert rows == [{"dataset": "demo", "n": len(LENGTHS), "other_steps": 0}]  # left out whole, even asked for
     assert warning in err  # and every process that leaves it out says so: never silently partial
@@ -72,7 +76,9 @@ def test_a_truncated_source_file_is_left_out_and_named_and_the_other_datasets_an
     done = run_zsbr("check", "--warehouse", str(warehouse.root))
     assert done.returncode == 1, done.stdout + done.stderr
     lines = done.stdout.splitlines()
-    assert lines[0].startswith(f"damaged: {steps}: truncated") and "repair: re-ingest its source: `zsbr ingest" in lines[0]
+    assert (
+        lines[0].startswith(f"damaged: {steps}: truncated") and "repair: re-ingest its source: `zsbr ingest" in lines[0]
+    )
     assert lines[-1].endswith(": 1 damaged") and len(lines) == 2
 
 
@@ -83,13 +89,25 @@ def test_the_ingest_the_warning_names_repairs_the_source(two_datasets, tmp_path)
     _, err = answer(warehouse, "SELECT count(*) FROM steps")
     command = shlex.split(re.search(r"`(zsbr ingest [^`]+)`", err).group(1))
     source = str((tmp_path / "other_src" / "other.hdf5").resolve())
-    assert command == ["zsbr", "ingest", "robomimic", source, "--dataset", "other", "--force", "--warehouse",
-                       str(warehouse.root)]
+    assert command == [
+        "zsbr",
+        "ingest",
+        "robomimic",
+        source,
+        "--dataset",
+        "other",
+        "--force",
+        "--warehouse",
+        str(warehouse.root),
+    ]
     done = run_zsbr(*command[1:])
     assert done.returncode == 0, done.stderr
     query = "SELECT dataset, count(*) AS n, sum(num_steps) AS steps FROM episodes GROUP BY ALL ORDER BY ALL"
     rows, err = answer(warehouse, query)
-    assert rows == [{"dataset": "demo", "n": 3, "steps": sum(LENGTHS)}, {"dataset": "other", "n": 2, "steps": sum(OTHER)}]
+    assert rows == [
+        {"dataset": "demo", "n": 3, "steps": sum(LENGTHS)},
+        {"dataset": "other", "n": 2, "steps": sum(OTHER)},
+    ]
     assert "damaged" not in err
     done = run_zsbr("check", "--warehouse", str(warehouse.root))
     assert done.returncode == 0 and done.stdout.strip().endswith("all sound"), done.stdout
@@ -105,14 +123,26 @@ def test_the_repair_hint_spells_the_ingest_options_with_their_defaults():
     from zsbr.cli import build_parser
     from zsbr.ingest import IngestConfig
 
-    defaults = {f.name: f.default for f in dataclasses.fields(IngestConfig) if f.name not in ("format", "path", "dataset")}
+    defaults = {
+        f.name: f.default for f in dataclasses.fields(IngestConfig) if f.name not in ("format", "path", "dataset")
+    }
     assert {name: default for name, _, default in check.INGEST_OPTIONS} == defaults
-    for fmt, options in (("rlds", ["--split", "test"]),
-                         ("lerobot", ["--frames", "all", "--camera", "c", "--skip-missing-videos", "--png-level", "3",
-                                      "--episode-prefix", "p"])):
+    for fmt, options in (
+        ("rlds", ["--split", "test"]),
+        (
+            "lerobot",
+            ["--frames", "all", "--camera", "c", "--skip-missing-videos", "--png-level", "3", "--episode-prefix", "p"],
+        ),
+    ):
         build_parser().parse_args(["ingest", fmt, "x", "--dataset", "d", *options, "--force"])  # every flag exists
-    assert {flag for _, flag, _ in check.INGEST_OPTIONS} == {"--split", "--frames", "--camera", "--skip-missing-videos",
-                                                             "--png-level", "--episode-prefix"}
+    assert {flag for _, flag, _ in check.INGEST_OPTIONS} == {
+        "--split",
+        "--frames",
+        "--camera",
+        "--skip-missing-videos",
+        "--png-level",
+        "--episode-prefix",
+    }
 
 
 def _truncate(path):
@@ -133,9 +163,11 @@ def test_a_damaged_database_is_one_line_for_every_command_and_moving_it_aside_ke
     damage(db_path)
     root = ["--warehouse", str(ingested.root)]
     models = ["--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"]]
-    for command in (["sql", "SELECT count(*) FROM steps", *root],
-                    ["embed", "--dataset", "demo", *models, *root],
-                    ["retrieve", "nut_assembly", "--dataset", "demo", *root]):
+    for command in (
+        ["sql", "SELECT count(*) FROM steps", *root],
+        ["embed", "--dataset", "demo", *models, *root],
+        ["retrieve", "nut_assembly", "--dataset", "demo", *root],
+    ):
         line = one_error_line(run_zsbr(*command))
         assert line.startswith(f"zsbr: error: the database {db_path} is damaged ("), line
         assert f"mv {db_path} {db_path}.damaged" in line and "zsbr embed" in line and "sources" in line

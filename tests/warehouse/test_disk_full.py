@@ -18,10 +18,12 @@ from zsbr.storage.warehouse import STAGING_DIR
 
 BIG = dict(lengths=[20] * 20, image_size=84)  # ~8.5 MB of frames: more than the disk has left
 SMALL = dict(lengths=[5, 6], image_size=48)
-COUNTS = ("SELECT dataset, (SELECT count(*) FROM episodes e WHERE e.dataset = d.dataset) AS episodes, "
-          "(SELECT count(*) FROM steps s WHERE s.dataset = d.dataset) AS steps, "
-          "(SELECT count(*) FROM frames f WHERE f.dataset = d.dataset) AS frames "
-          "FROM (SELECT DISTINCT dataset FROM episodes) d ORDER BY dataset")
+COUNTS = (
+    "SELECT dataset, (SELECT count(*) FROM episodes e WHERE e.dataset = d.dataset) AS episodes, "
+    "(SELECT count(*) FROM steps s WHERE s.dataset = d.dataset) AS steps, "
+    "(SELECT count(*) FROM frames f WHERE f.dataset = d.dataset) AS frames "
+    "FROM (SELECT DISTINCT dataset FROM episodes) d ORDER BY dataset"
+)
 
 
 def counts(root) -> dict:

@@ -13,8 +13,10 @@ from tests.fixtures.disk import fill
 from tests.fixtures.ingested import LENGTHS
 from tests.processes import run_zsbr
 
-CACHE = ("SELECT (SELECT count(*) FROM boxes) AS boxes, (SELECT count(*) FROM crops) AS crops, "
-         "(SELECT count(*) FROM frame_embeds) AS frame_embeds, (SELECT count(*) FROM steps) AS steps")
+CACHE = (
+    "SELECT (SELECT count(*) FROM boxes) AS boxes, (SELECT count(*) FROM crops) AS crops, "
+    "(SELECT count(*) FROM frame_embeds) AS frame_embeds, (SELECT count(*) FROM steps) AS steps"
+)
 
 
 def cache_counts(root) -> dict:
@@ -24,8 +26,23 @@ def cache_counts(root) -> dict:
 
 
 def embed(root, tiny_models):
-    return run_zsbr("embed", "--dataset", "demo", "--frames", "last", "--batch-size", "1", "--camera", "agentview",
-                    "--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"], "--warehouse", str(root))
+    return run_zsbr(
+        "embed",
+        "--dataset",
+        "demo",
+        "--frames",
+        "last",
+        "--batch-size",
+        "1",
+        "--camera",
+        "agentview",
+        "--detector",
+        tiny_models["owlvit"],
+        "--clip",
+        tiny_models["clip"],
+        "--warehouse",
+        str(root),
+    )
 
 
 @pytest.mark.slow

@@ -91,14 +91,14 @@ def test_a_reader_of_a_warehouse_not_yet_created_creates_nothing(tmp_path):
 
 def test_migration_to_format_3_parses_stored_task_rules_and_keeps_old_retrievals(v1_warehouse):
     con = duckdb.connect(str(v1_warehouse.db_path))  # rows as format 1 and 2 stored them
-    con.execute("INSERT INTO tasks VALUES ('peg', ['wooden peg'], ['nut on peg'], ['bare peg'], 'owl', 'clip', 0.1, "
-                "'mean_last:3', NULL, 'box', 'failure', 'user', now())")
+    con.execute(
+        "INSERT INTO tasks VALUES ('peg', ['wooden peg'], ['nut on peg'], ['bare peg'], 'owl', 'clip', 0.1, "
+        "'mean_last:3', NULL, 'box', 'failure', 'user', now())"
+    )
     con.execute("INSERT INTO retrievals VALUES ('peg', 'demo', 'demo_0', 0.25, true, true, 'd', 'c', now())")
     con.close()
     db.refresh_views(v1_warehouse)
-    assert rows(v1_warehouse, "SELECT frame_rule, aggregate, last_n FROM tasks") == [
-        ("mean_last:3", "mean", 3)
-    ]
+    assert rows(v1_warehouse, "SELECT frame_rule, aggregate, last_n FROM tasks") == [("mean_last:3", "mean", 3)]
     assert rows(v1_warehouse, "SELECT episode_id, margin, retrieved, camera, step_index FROM retrievals") == [
         ("demo_0", 0.25, True, None, None)
     ]

@@ -19,8 +19,10 @@ def format_3_cache(warehouse: Warehouse, rng) -> dict:
         for model in ("owl_a", "owl_b"):
             for rank in range(2):
                 v = rng.standard_normal(8).astype(np.float32)
-                con.execute("INSERT INTO boxes VALUES (?, ?, ?, ?, ?, ?, 0, [0.5, 0.5, 0.1, 0.1], [1, 1, 2, 2], NULL, ?, -1, 1)",
-                            [*key, model, rank, v.tolist()])
+                con.execute(
+                    "INSERT INTO boxes VALUES (?, ?, ?, ?, ?, ?, 0, [0.5, 0.5, 0.1, 0.1], [1, 1, 2, 2], NULL, ?, -1, 1)",
+                    [*key, model, rank, v.tolist()],
+                )
                 expected["boxes"][(*key, model, rank)] = v
         v = rng.standard_normal(4).astype(np.float32)
         con.execute("INSERT INTO crops VALUES (?, ?, ?, ?, 'owl_a', 0, 'clip', [1, 1, 2, 2], ?)", [*key, v.tolist()])
@@ -42,11 +44,19 @@ def test_vectors_move_to_their_files_exactly(tmp_path):
     db.refresh_views(warehouse)
     with db.read(warehouse) as con:
         assert con.execute("SELECT value FROM zsbr_meta WHERE key = 'format_version'").fetchall() == [("4",)]
-        frame_ids = dict(con.execute("SELECT (dataset, episode_id, step_index, camera), frame_id FROM frame_keys").fetchall())
+        frame_ids = dict(
+            con.execute("SELECT (dataset, episode_id, step_index, camera), frame_id FROM frame_keys").fetchall()
+        )
         assert len(frame_ids) == len(KEYS) and sorted(frame_ids.values()) == list(range(1, len(KEYS) + 1))
-        for table, model, extra in (("boxes", "detector_key", ", rank"), ("crops", "clip_key", ""), ("frame_embeds", "clip_key", "")):
-            got = con.sql(f"SELECT dataset, episode_id, step_index, camera, frame_id, {model}{extra}, vector_id "
-                          f"FROM {table} ORDER BY ALL").to_arrow_table()
+        for table, model, extra in (
+            ("boxes", "detector_key", ", rank"),
+            ("crops", "clip_key", ""),
+            ("frame_embeds", "clip_key", ""),
+        ):
+            got = con.sql(
+                f"SELECT dataset, episode_id, step_index, camera, frame_id, {model}{extra}, vector_id "
+                f"FROM {table} ORDER BY ALL"
+            ).to_arrow_table()
             assert got.num_rows == len(expected[table])
             found = vectors.of_rows(con, table, got)
             for i, row in enumerate(got.to_pylist()):
@@ -54,5 +64,7 @@ def test_vectors_move_to_their_files_exactly(tmp_path):
                 assert row["frame_id"] == frame_ids[key]
                 rest = (row[model], row["rank"]) if table == "boxes" else (row[model],)
                 np.testing.assert_array_equal(found[i], expected[table][(*key, *rest)])
-        assert con.execute("SELECT count(*) FROM duckdb_constraints() WHERE table_name IN ('boxes', 'crops', "
-                           "'frame_embeds') AND constraint_type = 'PRIMARY KEY'").fetchall() == [(0,)]
+        assert con.execute(
+            "SELECT count(*) FROM duckdb_constraints() WHERE table_name IN ('boxes', 'crops', "
+            "'frame_embeds') AND constraint_type = 'PRIMARY KEY'"
+        ).fetchall() == [(0,)]

@@ -16,8 +16,10 @@ from zsbr.storage import db
 from zsbr.storage.migrations import FORMAT_TABLES, MIGRATIONS, import_legacy_runs
 from zsbr.storage.warehouse import FORMAT_VERSION, Warehouse
 
-TASK_2 = ("['peg'], ['nut on peg'], ['bare peg'], 'owl', 'clip', 0.1, {rule}, NULL, 'box', 'failure', 'user', "
-          "TIMESTAMPTZ '2026-12-15 12:00:00+00'")
+TASK_2 = (
+    "['peg'], ['nut on peg'], ['bare peg'], 'owl', 'clip', 0.1, {rule}, NULL, 'box', 'failure', 'user', "
+    "TIMESTAMPTZ '2026-12-15 12:00:00+00'"
+)
 
 
 def build(warehouse: Warehouse, version: int) -> duckdb.DuckDBPyConnection:
@@ -41,16 +43,43 @@ def test_legacy_run_logs_are_imported(warehouse):
     con = build(warehouse, 1)
     log = warehouse.root / "tables" / "embed" / "demo" / "runs.jsonl"  # where format 1 logged its runs
     log.parent.mkdir(parents=True)
-    config = dict(dataset="demo", detector="google/owlvit-base-patch32", clip="openai/clip-vit-base-patch32",
-                  frames="last", camera=None, dtype="fp32", device="cpu", top_k=32, k_crop=8, all_patches=False,
-                  batch_size=8)
-    summary = dict(dataset="demo", camera="agentview", frames="last", detector_key="owlvit:owlvit-base-patch32:abc:fp32",
-                   clip_key="clip:clip-vit-base-patch32:def:fp32", is_tiny_random=False, count_selected=25,
-                   count_planned=25, counts={"boxes": 800, "crops": 200, "frame_embeds": 25}, seconds=12.5)
+    config = dict(
+        dataset="demo",
+        detector="google/owlvit-base-patch32",
+        clip="openai/clip-vit-base-patch32",
+        frames="last",
+        camera=None,
+        dtype="fp32",
+        device="cpu",
+        top_k=32,
+        k_crop=8,
+        all_patches=False,
+        batch_size=8,
+    )
+    summary = dict(
+        dataset="demo",
+        camera="agentview",
+        frames="last",
+        detector_key="owlvit:owlvit-base-patch32:abc:fp32",
+        clip_key="clip:clip-vit-base-patch32:def:fp32",
+        is_tiny_random=False,
+        count_selected=25,
+        count_planned=25,
+        counts={"boxes": 800, "crops": 200, "frame_embeds": 25},
+        seconds=12.5,
+    )
     v2 = dict(summary, detector_key="owlv2:owlv2-base-patch16:123:bf16", count_planned=0, counts={})
-    log.write_text("\n".join([json.dumps(dict(config=config, summary=summary)), "not json",
-                              json.dumps(dict(config=config, summary=dict(summary, camera=None))),  # unreadable
-                              json.dumps(dict(config=dict(config, all_patches=True), summary=v2))]) + "\n")
+    log.write_text(
+        "\n".join(
+            [
+                json.dumps(dict(config=config, summary=summary)),
+                "not json",
+                json.dumps(dict(config=config, summary=dict(summary, camera=None))),  # unreadable
+                json.dumps(dict(config=dict(config, all_patches=True), summary=v2)),
+            ]
+        )
+        + "\n"
+    )
     MIGRATIONS[1](con, warehouse)
     assert import_legacy_runs(con, warehouse) == 0  # ids come from the file and line
     assert con.execute(
@@ -62,7 +91,8 @@ def test_legacy_run_logs_are_imported(warehouse):
     ]
     assert all(r[0].startswith("legacy-") for r in con.execute("SELECT run_id FROM embed_runs").fetchall())
     assert {r[0] for r in con.execute("SELECT table_name FROM duckdb_tables()").fetchall()} == {
-        *FORMAT_TABLES[2], "zsbr_meta"
+        *FORMAT_TABLES[2],
+        "zsbr_meta",
     }
 
 
@@ -73,8 +103,11 @@ def test_a_format_2_warehouse_gets_its_tasks_rules_parsed_and_keeps_its_retrieva
     con.execute("INSERT INTO retrievals VALUES ('peg', 'demo', 'demo_0', 0.25, true, true, 'd', 'c', now())")
     con.close()
     db.refresh_views(warehouse)
-    assert rows(warehouse, "SELECT name, frame_rule, aggregate, last_n, threshold, created_at::VARCHAR FROM tasks "
-                           "WHERE origin = 'user' ORDER BY name") == [
+    assert rows(
+        warehouse,
+        "SELECT name, frame_rule, aggregate, last_n, threshold, created_at::VARCHAR FROM tasks "
+        "WHERE origin = 'user' ORDER BY name",
+    ) == [
         ("can", "max", "max", None, pytest.approx(0.1), "2026-12-15 12:00:00+00"),
         ("cube", "last", "mean", 1, pytest.approx(0.1), "2026-12-15 12:00:00+00"),
         ("lid", "last", "mean", 1, pytest.approx(0.1), "2026-12-15 12:00:00+00"),

@@ -10,7 +10,9 @@ from zsbr.storage.warehouse import Warehouse
 
 
 def register(subparsers, common) -> None:
-    parser = subparsers.add_parser("embed", parents=[common], help="cache detector boxes and CLIP embeddings (once per frame)")
+    parser = subparsers.add_parser(
+        "embed", parents=[common], help="cache detector boxes and CLIP embeddings (once per frame)"
+    )
     add_flags(parser, EmbedConfig, optional=True)  # --dataset: said by run (not needed with --fill-missing-crops)
     parser.add_argument(
         "--fill-missing-crops",
@@ -38,4 +40,3 @@ def run(args) -> int:
 
     print(run_embed(warehouse, EmbedConfig(**config_fields(EmbedConfig, args))))
     return 0
-

@@ -32,10 +32,13 @@ class EmbedConfig:
     dataset: str = option(help="dataset to embed (required unless --fill-missing-crops)")
     detector: str = option(DEFAULT_DETECTOR, help="OWL-ViT / OWLv2 hub name or directory")
     clip: str = option(DEFAULT_CLIP, help="CLIP hub name or directory")
-    frames: str = option("last", help="frame selection (zsbr.frames): last | stride:N | all | steps:I,J,... (default: %(default)s)")
+    frames: str = option(
+        "last", help="frame selection (zsbr.frames): last | stride:N | all | steps:I,J,... (default: %(default)s)"
+    )
     camera: str | None = option(None, help="camera to embed (default: the dataset's only camera)")
     dtype: str = option(
-        "auto", choices=DTYPE_CHOICES,
+        "auto",
+        choices=DTYPE_CHOICES,
         help="auto (default): fp32 on a CPU, whatever its instructions (bf16: --dtype bf16, a cache of its own); "
         "bf16 on a GPU (fp16 on one without bf16); fp16 is for GPUs only (models.choose_dtype)",
     )
@@ -44,15 +47,15 @@ class EmbedConfig:
     k_crop: int = option(8, help="of those, the best boxes whose crops CLIP embeds (default %(default)s)")
     all_patches: bool = option(False, help="cache every patch as a candidate box (exact arbitrary queries; big)")
     vector_dtype: str | None = option(
-        None, choices=sorted(VECTOR_DTYPES),
+        None,
+        choices=sorted(VECTOR_DTYPES),
         help="how the cached vectors are stored: fp32 (default for a new cache) | fp16 (half the bytes) | "
         "int8 (a quarter, with a scale per vector); a model's vectors keep the storage they started with",
     )
-    batch_size: int | None = option(
-        None, help="frames per batch and per commit (default 8 on a CPU, 64 on a GPU)"
-    )
+    batch_size: int | None = option(None, help="frames per batch and per commit (default 8 on a CPU, 64 on a GPU)")
     engine: str = option(
-        "local", choices=ENGINES,
+        "local",
+        choices=ENGINES,
         help="local (default): this process | ray: a Ray Data actor pool (zsbr.embed.ray_engine)",
     )
     address: str | None = option(
@@ -61,9 +64,7 @@ class EmbedConfig:
     workers: int | None = option(
         None, help="ray: actors, one model copy each (default: one per GPU share, else one per CPU)"
     )
-    gpus_per_worker: float = option(
-        0.0, help="ray: GPUs per actor, fractional allowed (several actors per GPU)"
-    )
+    gpus_per_worker: float = option(0.0, help="ray: GPUs per actor, fractional allowed (several actors per GPU)")
     cpus_per_worker: float = option(
         0.5, help="ray: CPUs per actor (default %(default)s: 1.0 starves Ray Data's read tasks on 2 CPUs)"
     )
@@ -85,11 +86,15 @@ class EmbedConfig:
         if self.k_crop < 0:
             raise ZsbrError(f"embed k_crop = {self.k_crop}: must be at least 0")
         if not self.all_patches and self.k_crop > self.top_k:
-            raise ZsbrError(f"embed k_crop = {self.k_crop} exceeds top_k = {self.top_k}: only cached boxes can be cropped")
+            raise ZsbrError(
+                f"embed k_crop = {self.k_crop} exceeds top_k = {self.top_k}: only cached boxes can be cropped"
+            )
         self._check_engine()
 
     def _check_engine(self) -> None:
-        check_engine("embed", self.engine, {name: getattr(self, name) != default_of(EmbedConfig, name) for name in RAY_OPTIONS})
+        check_engine(
+            "embed", self.engine, {name: getattr(self, name) != default_of(EmbedConfig, name) for name in RAY_OPTIONS}
+        )
         if self.engine == "local":
             return
         if self.workers is not None and self.workers < 1:

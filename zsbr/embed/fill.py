@@ -51,12 +51,15 @@ def load_cached_clip(name_or_path: str, dtype: str, clip_key: str, device: str =
     """Load a CLIP model and check it still is the one `clip_key` was made with."""
     clip = load_clip(name_or_path, dtype, device)
     if clip.model_key != clip_key:
-        raise ZsbrError(f"{name_or_path} now loads as {clip.model_key}, not {clip_key}: its weights changed since it was cached")
+        raise ZsbrError(
+            f"{name_or_path} now loads as {clip.model_key}, not {clip_key}: its weights changed since it was cached"
+        )
     return clip
 
 
-def fill_task_crops(warehouse, task: str, dataset: str | None = None, device: str = "cpu",
-                    batch_size: int | None = None) -> FillSummary:
+def fill_task_crops(
+    warehouse, task: str, dataset: str | None = None, device: str = "cpu", batch_size: int | None = None
+) -> FillSummary:
     """Compute the crops that `task`'s retrieval over `dataset` (or every dataset) reports missing."""
     check_identifier(task, "task name")
     query = "SELECT * FROM task_missing_crops WHERE task = $task"
@@ -74,8 +77,9 @@ def fill_task_crops(warehouse, task: str, dataset: str | None = None, device: st
     return summary
 
 
-def fill_missing_crops(warehouse, requests: pa.Table, clips=None, device="cpu", batch_size: int | None = None,
-                       progress=True) -> FillSummary:
+def fill_missing_crops(
+    warehouse, requests: pa.Table, clips=None, device="cpu", batch_size: int | None = None, progress=True
+) -> FillSummary:
     """Compute the crops named by `requests` (rows with REQUEST_COLUMNS) that are not cached.
 
     `clips` maps clip_key -> loaded Clip; keys not in it are loaded from the models table.

@@ -85,7 +85,12 @@ class EmbedSummary:
 
 def resolve_camera(con, dataset: str, camera: str | None) -> str:
     """The camera to embed: the one asked for, or the dataset's only one."""
-    cameras = [r[0] for r in con.execute("SELECT DISTINCT camera FROM frames WHERE dataset = ? ORDER BY camera", [dataset]).fetchall()]
+    cameras = [
+        r[0]
+        for r in con.execute(
+            "SELECT DISTINCT camera FROM frames WHERE dataset = ? ORDER BY camera", [dataset]
+        ).fetchall()
+    ]
     if not cameras:
         raise ZsbrError(f"dataset {dataset!r} has no frames in the warehouse (ingest it first: zsbr ingest ...)")
     if camera is None:
@@ -116,21 +121,42 @@ def run_embed(warehouse: Warehouse, config: EmbedConfig, builder=build_models, p
     detector_key, clip_key = detector.key(config.dtype), clip.key(config.dtype)
     ranking_prompts = catalog.detection_prompts_for_ranking()
     run = runs.EmbedRun(
-        dataset=config.dataset, camera="", frames=str(config.selection), detector_key=detector_key, clip_key=clip_key,
-        top_k=config.top_k, k_crop=config.k_crop, all_patches=config.all_patches,
+        dataset=config.dataset,
+        camera="",
+        frames=str(config.selection),
+        detector_key=detector_key,
+        clip_key=clip_key,
+        top_k=config.top_k,
+        k_crop=config.k_crop,
+        all_patches=config.all_patches,
         boxes_per_frame=config.boxes_per_frame(detector_num_patches(detector.files.directory)),
         **runs.Ranking.of(detector_key, ranking_prompts).fields(),
     )
     # Two embeds of the same frames with the same models would compute them twice: one waits.
     # (Per detector, not per model pair: two embeds filling boxes of one detector would mix rankings.)
     detector_id = hashlib.sha1(detector_key.encode()).hexdigest()[:12]
-    with warehouse.named_lock(f"embed-{config.dataset}-{detector_id}", f"embedding of {config.dataset!r} with this detector"):
+    with warehouse.named_lock(
+        f"embed-{config.dataset}-{detector_id}", f"embedding of {config.dataset!r} with this detector"
+    ):
         plan, counts, extended, engine_report = _embed(warehouse, config, builder, run, ranking_prompts, progress)
     return EmbedSummary(
-        config.dataset, run.camera, run.frames, detector_key, clip_key, detector.is_tiny_random or clip.is_tiny_random,
-        run.count_selected, plan.num_rows, counts, time.perf_counter() - started,
-        boxes_per_frame=run.boxes_per_frame, all_patches=config.all_patches, extended=dict(extended), run_id=run.run_id,
-        dtype=str(dtype), dtype_note=dtype_note(dtype.dtype, config.device), engine=config.engine,
+        config.dataset,
+        run.camera,
+        run.frames,
+        detector_key,
+        clip_key,
+        detector.is_tiny_random or clip.is_tiny_random,
+        run.count_selected,
+        plan.num_rows,
+        counts,
+        time.perf_counter() - started,
+        boxes_per_frame=run.boxes_per_frame,
+        all_patches=config.all_patches,
+        extended=dict(extended),
+        run_id=run.run_id,
+        dtype=str(dtype),
+        dtype_note=dtype_note(dtype.dtype, config.device),
+        engine=config.engine,
         engine_report=engine_report,
     )
 
@@ -149,7 +175,9 @@ def _embed(warehouse: Warehouse, config: EmbedConfig, builder, run: runs.EmbedRu
         run.count_selected = con.execute(
             f"SELECT count(*) FROM ({selected_frames_sql(selection)})", dict(dataset=config.dataset, camera=camera)
         ).fetchall()[0][0]
-        plan = plan_embed(con, selection, config.dataset, camera, run.detector_key, run.clip_key, config.k_crop, run.boxes_per_frame)
+        plan = plan_embed(
+            con, selection, config.dataset, camera, run.detector_key, run.clip_key, config.k_crop, run.boxes_per_frame
+        )
         recorded = runs.recorded_rankings(con, config.dataset, camera, run.detector_key)
     needs_boxes = plan["needs_boxes"].to_pylist()
     cached = [c for c, needs in zip(plan["cached_boxes"].to_pylist(), needs_boxes) if needs and c]
@@ -170,7 +198,9 @@ def _embed(warehouse: Warehouse, config: EmbedConfig, builder, run: runs.EmbedRu
             verify_cached_ranks=verify,
         )
         # ray: the actors build their own models; the driver's CPU copies only give the models' rows
-        detector, clip = builder(config, need_detector) if config.engine == "local" else models_on_cpu(config, need_detector)
+        detector, clip = (
+            builder(config, need_detector) if config.engine == "local" else models_on_cpu(config, need_detector)
+        )
         with db.write(warehouse) as con, db.transaction(con):
             register(con, *[m for m in (detector, clip) if m is not None])
             runs.record(con, run)
@@ -182,8 +212,15 @@ def _embed(warehouse: Warehouse, config: EmbedConfig, builder, run: runs.EmbedRu
                 del detector, clip
                 counts, report = drive_ray(warehouse, plan, config, builder, need_detector, mapper_args, desc, progress)
             else:
-                counts = drive(warehouse, plan, EmbedMapper(clip, detector, **mapper_args), config.frames_per_batch, desc, progress,
-                               config.vector_dtype)
+                counts = drive(
+                    warehouse,
+                    plan,
+                    EmbedMapper(clip, detector, **mapper_args),
+                    config.frames_per_batch,
+                    desc,
+                    progress,
+                    config.vector_dtype,
+                )
         except BaseException:
             _record_quietly(warehouse, run.finish("failed"))
             raise

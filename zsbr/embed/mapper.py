@@ -61,8 +61,17 @@ class EmbedMapper:
     boxes whose ranking was not recorded); a frame where they are not stops the run.
     """
 
-    def __init__(self, clip, detector=None, detector_key=None, top_k=32, k_crop=8, all_patches=False, ranking_prompts=(),
-                 verify_cached_ranks=False):
+    def __init__(
+        self,
+        clip,
+        detector=None,
+        detector_key=None,
+        top_k=32,
+        k_crop=8,
+        all_patches=False,
+        ranking_prompts=(),
+        verify_cached_ranks=False,
+    ):
         self.clip = clip
         self.detector = detector
         self.detector_key = detector_key or detector.model_key
@@ -123,7 +132,9 @@ class EmbedMapper:
         ranks = np.concatenate(rows_rank).astype(np.int32)
         cxcywh = candidates.boxes_cxcywh[at]
         sizes = [frames[i].image.size for i in at[0]]  # (width, height) per row
-        xyxy = np.stack([detector.frame_boxes(box, w, h) for box, (w, h) in zip(cxcywh, sizes)]) if len(ranks) else cxcywh
+        xyxy = (
+            np.stack([detector.frame_boxes(box, w, h) for box, (w, h) in zip(cxcywh, sizes)]) if len(ranks) else cxcywh
+        )
         count = len(ranks)
         objectness = candidates.objectness
         columns = {

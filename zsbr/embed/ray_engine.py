@@ -67,8 +67,15 @@ class RayReport:
         span = self.last_done_at - self.first_done_at
         return (total - self.count_first_frames) / span if span > 0 else float("nan")
 
-    def add(self, worker: str, count_frames: int, seconds_read: float, seconds_decode: float, seconds_model: float,
-            done_at: float):
+    def add(
+        self,
+        worker: str,
+        count_frames: int,
+        seconds_read: float,
+        seconds_decode: float,
+        seconds_model: float,
+        done_at: float,
+    ):
         if not self.first_done_at or done_at < self.first_done_at:
             self.first_done_at, self.count_first_frames = done_at, count_frames
         self.last_done_at = max(self.last_done_at, done_at)
@@ -112,6 +119,7 @@ class RayReport:
 
 # Batches between Ray and zsbr: plain Arrow tables. In: the plan's columns, the frame's encoded
 # `image` and `seconds_read`. Out: one row per mapper call, each cache table as Arrow IPC bytes.
+
 
 def _to_ipc(table: pa.Table) -> bytes:
     sink = pa.BufferOutputStream()
@@ -170,13 +178,26 @@ class EmbedActor:
         rows = self.mapper(frames)
         seconds_read = sum(batch.column("seconds_read").to_pylist())
         return rows_to_batch(
-            rows, len(frames), worker=self.worker, seconds_read=seconds_read,
-            seconds_decode=decoded - started, seconds_model=time.perf_counter() - decoded, done_at=time.time(),
+            rows,
+            len(frames),
+            worker=self.worker,
+            seconds_read=seconds_read,
+            seconds_decode=decoded - started,
+            seconds_model=time.perf_counter() - decoded,
+            done_at=time.time(),
         )
 
 
-def drive_ray(warehouse: Warehouse, plan: pa.Table, config, builder, need_detector: bool, mapper_args: dict,
-              desc: str, progress: bool = True) -> tuple[dict[str, int], RayReport]:
+def drive_ray(
+    warehouse: Warehouse,
+    plan: pa.Table,
+    config,
+    builder,
+    need_detector: bool,
+    mapper_args: dict,
+    desc: str,
+    progress: bool = True,
+) -> tuple[dict[str, int], RayReport]:
     """Run the mapper over every planned frame in a Ray Data actor pool, committing in the driver.
 
     Joins the running Ray instance if there is one (ray.init done by the caller), else starts or
@@ -203,13 +224,25 @@ def _run(ray, warehouse, plan, config, builder, need_detector, mapper_args, desc
         actor_resources["num_gpus"] = config.gpus_per_worker
     dataset = (
         ray.data.from_arrow(slices)
-        .map_batches(read_frames, fn_kwargs={"warehouse_root": str(warehouse.root)}, batch_size=None,
-                     batch_format="pyarrow", num_cpus=READ_CPUS)
+        .map_batches(
+            read_frames,
+            fn_kwargs={"warehouse_root": str(warehouse.root)},
+            batch_size=None,
+            batch_format="pyarrow",
+            num_cpus=READ_CPUS,
+        )
         .map_batches(
             EmbedActor,
-            fn_constructor_kwargs=dict(config=config, need_detector=need_detector, mapper_args=mapper_args,
-                                       builder=builder, threads=max(1, int(config.cpus_per_worker))),
-            batch_size=config.frames_per_batch, batch_format="pyarrow", compute=ray.data.ActorPoolStrategy(size=workers),
+            fn_constructor_kwargs=dict(
+                config=config,
+                need_detector=need_detector,
+                mapper_args=mapper_args,
+                builder=builder,
+                threads=max(1, int(config.cpus_per_worker)),
+            ),
+            batch_size=config.frames_per_batch,
+            batch_format="pyarrow",
+            compute=ray.data.ActorPoolStrategy(size=workers),
             **actor_resources,
         )
     )

@@ -40,7 +40,14 @@ class WorkFrame:
 
 
 def plan_embed(
-    con, selection: FrameSelection, dataset: str, camera: str, detector_key: str, clip_key: str, k_crop: int, boxes_per_frame: int
+    con,
+    selection: FrameSelection,
+    dataset: str,
+    camera: str,
+    detector_key: str,
+    clip_key: str,
+    k_crop: int,
+    boxes_per_frame: int,
 ) -> pa.Table:
     """The frames the selection picks that have fewer than `boxes_per_frame` boxes, miss a frame
     embedding, or miss crops of cached boxes (rank < k_crop).
@@ -60,7 +67,7 @@ def plan_embed(
         short_patches AS (
             SELECT b.dataset, b.episode_id, b.step_index, b.camera, list(b.patch_index ORDER BY b.rank) AS cached_patches
             FROM cached_boxes AS b
-            JOIN box_counts AS n ON {_on('n', 'b')} AND n.cached_boxes < $boxes_per_frame
+            JOIN box_counts AS n ON {_on("n", "b")} AND n.cached_boxes < $boxes_per_frame
             GROUP BY ALL
         ),
         embedded_frames AS (
@@ -77,7 +84,7 @@ def plan_embed(
                    list(b.box_xyxy ORDER BY b.rank) AS crop_boxes
             FROM cached_boxes AS b
             WHERE b.rank < $k_crop
-              AND NOT EXISTS (SELECT 1 FROM cached_crops AS c WHERE {_on('c', 'b')} AND c.rank = b.rank)
+              AND NOT EXISTS (SELECT 1 FROM cached_crops AS c WHERE {_on("c", "b")} AND c.rank = b.rank)
             GROUP BY b.dataset, b.episode_id, b.step_index, b.camera
         )
         SELECT s.dataset, s.episode_id, s.step_index, s.camera,
@@ -88,15 +95,19 @@ def plan_embed(
                coalesce(n.cached_boxes, 0)::INTEGER AS cached_boxes,
                coalesce(p.cached_patches, []::INTEGER[]) AS cached_patches
         FROM selected AS s
-        LEFT JOIN box_counts AS n ON {_on('n', 's')}
-        LEFT JOIN short_patches AS p ON {_on('p', 's')}
-        LEFT JOIN embedded_frames AS ef ON {_on('ef', 's')}
-        LEFT JOIN uncropped_boxes AS u ON {_on('u', 's')}
+        LEFT JOIN box_counts AS n ON {_on("n", "s")}
+        LEFT JOIN short_patches AS p ON {_on("p", "s")}
+        LEFT JOIN embedded_frames AS ef ON {_on("ef", "s")}
+        LEFT JOIN uncropped_boxes AS u ON {_on("u", "s")}
         WHERE coalesce(n.cached_boxes, 0) < $boxes_per_frame OR ef.dataset IS NULL OR u.dataset IS NOT NULL
         ORDER BY s.dataset, s.episode_id, s.step_index
     """
     params = dict(
-        dataset=dataset, camera=camera, detector_key=detector_key, clip_key=clip_key, k_crop=k_crop,
+        dataset=dataset,
+        camera=camera,
+        detector_key=detector_key,
+        clip_key=clip_key,
+        k_crop=k_crop,
         boxes_per_frame=boxes_per_frame,
     )
     return con.sql(sql, params=params).to_arrow_table()
@@ -112,10 +123,10 @@ def plan_crops(con, requests: pa.Table, detector_key: str, clip_key: str) -> pa.
                list(b.rank ORDER BY b.rank) AS crop_ranks,
                list(b.box_xyxy ORDER BY b.rank) AS crop_boxes
         FROM (SELECT DISTINCT * FROM crop_requests) AS r
-        JOIN boxes AS b ON {_on('b', 'r')} AND b.rank = r.rank AND b.detector_key = $detector_key
+        JOIN boxes AS b ON {_on("b", "r")} AND b.rank = r.rank AND b.detector_key = $detector_key
         WHERE NOT EXISTS (
             SELECT 1 FROM crops AS c
-            WHERE {_on('c', 'b')} AND c.rank = b.rank AND c.detector_key = $detector_key AND c.clip_key = $clip_key
+            WHERE {_on("c", "b")} AND c.rank = b.rank AND c.detector_key = $detector_key AND c.clip_key = $clip_key
         )
         GROUP BY b.dataset, b.episode_id, b.step_index, b.camera
         ORDER BY b.dataset, b.episode_id, b.step_index
@@ -158,7 +169,7 @@ def planned_frames(cursor, plan: pa.Table, batch_size: int) -> Iterator[pa.Recor
     sql = f"""
         SELECT p.*, f.image
         FROM embed_plan AS p
-        JOIN frames AS f ON {_on('f', 'p')}
+        JOIN frames AS f ON {_on("f", "p")}
     """
     yield from cursor.sql(sql).to_arrow_reader(batch_size)
 

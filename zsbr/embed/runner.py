@@ -9,8 +9,15 @@ from zsbr.embed.writer import CacheWriter
 from zsbr.storage.warehouse import Warehouse
 
 
-def drive(warehouse: Warehouse, plan, mapper, batch_size: int, desc: str, progress: bool = True,
-          vector_dtype: str | None = None) -> dict[str, int]:
+def drive(
+    warehouse: Warehouse,
+    plan,
+    mapper,
+    batch_size: int,
+    desc: str,
+    progress: bool = True,
+    vector_dtype: str | None = None,
+) -> dict[str, int]:
     """Run `mapper` over every planned frame, committing as it goes; returns rows written per table.
 
     The progress bar counts committed frames: what another shell's query can already see.

@@ -124,8 +124,15 @@ def recorded_rankings(con, dataset: str, camera: str, detector_key: str) -> dict
     return {name: Ranking(name, None if prompts is None else tuple(prompts)) for name, prompts in found}
 
 
-def check_extension(recorded: dict, ranking: Ranking, dataset: str, camera: str, detector_key: str,
-                    count_extended: int, cached_per_frame: int) -> bool:
+def check_extension(
+    recorded: dict,
+    ranking: Ranking,
+    dataset: str,
+    camera: str,
+    detector_key: str,
+    count_extended: int,
+    cached_per_frame: int,
+) -> bool:
     """May `count_extended` frames with cached boxes get more, ranked by `ranking`?
 
     Refuses (ZsbrError) when another ranking is recorded for these boxes: the new ranks would
@@ -149,7 +156,9 @@ def check_extension(recorded: dict, ranking: Ranking, dataset: str, camera: str,
 
 def drop_command(dataset: str, camera: str, detector_key: str) -> str:
     """The command that forgets a (dataset, camera, detector)'s boxes, their crops and run records."""
-    values = {k: v.replace("'", "''") for k, v in dict(dataset=dataset, camera=camera, detector_key=detector_key).items()}
+    values = {
+        k: v.replace("'", "''") for k, v in dict(dataset=dataset, camera=camera, detector_key=detector_key).items()
+    }
     where = " AND ".join(f"{k} = '{v}'" for k, v in values.items())
     delete = "; ".join(f"DELETE FROM {table} WHERE {where}" for table in ("crops", "boxes", "embed_runs"))
     return f'zsbr sql --write --allow-cache-loss "{delete}"'

@@ -85,8 +85,10 @@ class CacheWriter:
         if tables:
             started = time.perf_counter()
             with db.write(self.warehouse) as con, db.transaction(con):
-                inserted = {name: cache.insert_rows(con, self.warehouse.root, name, t, self.vector_dtype)
-                            for name, t in tables.items()}
+                inserted = {
+                    name: cache.insert_rows(con, self.warehouse.root, name, t, self.vector_dtype)
+                    for name, t in tables.items()
+                }
             self.seconds_commit += time.perf_counter() - started
             for name, count in inserted.items():
                 self.counts[name] += count

@@ -24,7 +24,9 @@ class Agent:
         self.image_shapes = dict(self.policy.image_shapes)
         not_square = {c: s for c, s in self.image_shapes.items() if s[0] != s[1]}
         if not_square:
-            raise ZsbrError(f"the policy was trained on non-square frames {not_square}; robosuite rollouts render square ones")
+            raise ZsbrError(
+                f"the policy was trained on non-square frames {not_square}; robosuite rollouts render square ones"
+            )
         self.low_noise = ckpt.config.policy.low_noise_eval
         self.reset_every = ckpt.config.rnn_reset_every
         self.reset(0)
@@ -51,7 +53,9 @@ class Agent:
         for camera, shape in self.image_shapes.items():
             frame = np.ascontiguousarray(obs[camera + IMAGE_SUFFIX])
             if frame.shape != shape:
-                raise ZsbrError(f"env frame of camera {camera!r} has shape {frame.shape}; the policy was trained on {shape}")
+                raise ZsbrError(
+                    f"env frame of camera {camera!r} has shape {frame.shape}; the policy was trained on {shape}"
+                )
             images[camera] = torch.from_numpy(frame)[None, None]
         x = torch.from_numpy(np.concatenate(parts) if parts else np.zeros(0, np.float32))[None, None, :]
         gmm, self._state = self.policy(x, self._state, low_noise=self.low_noise, images=images)

@@ -30,7 +30,9 @@ def parse_env_meta(text: str, where: str) -> dict:
     if not isinstance(meta, dict) or "env_name" not in meta:
         raise ZsbrError(f"{where}: env_meta has no env_name (robomimic env_args expected)")
     if meta.get("type", ROBOSUITE_ENV_TYPE) != ROBOSUITE_ENV_TYPE:
-        raise ZsbrError(f"{where}: env type {meta.get('type')} is not robosuite ({ROBOSUITE_ENV_TYPE}); cannot evaluate")
+        raise ZsbrError(
+            f"{where}: env type {meta.get('type')} is not robosuite ({ROBOSUITE_ENV_TYPE}); cannot evaluate"
+        )
     return meta
 
 
@@ -47,8 +49,13 @@ def make_env(env_meta: dict, offscreen: bool = False):
         robot = kwargs.get("robots", ["Panda"])
         robot = robot[0] if isinstance(robot, list) else robot
         kwargs["controller_configs"] = refactor_composite_controller_config(controller, robot, ["right"])
-    kwargs.update(has_renderer=False, has_offscreen_renderer=offscreen, use_camera_obs=False,
-                  ignore_done=True, use_object_obs=True)
+    kwargs.update(
+        has_renderer=False,
+        has_offscreen_renderer=offscreen,
+        use_camera_obs=False,
+        ignore_done=True,
+        use_object_obs=True,
+    )
     return make_sim_env({**env_meta, "env_kwargs": kwargs}, offscreen=offscreen, seed=CONSTRUCTION_SEED)
 
 

@@ -188,9 +188,13 @@ def _accuracy(con, plan: Plan, cell: Cell) -> Accuracy:
         models.add((detector, clip))
         tiny |= {r[0] for r in con.execute(TINY_SQL, {"detector": detector, "clip": clip}).fetchall()}
     correct, labelled = sum(s.correct for s in per_seed), sum(s.labelled for s in per_seed)
-    return Accuracy(per_seed, **_spread([s.value for s in per_seed]),
-                    pooled=PooledAccuracy(correct, labelled, correct / labelled if labelled else None),
-                    models=sorted({f"{d} + {c}" for d, c in models}), tiny_models=sorted(tiny))
+    return Accuracy(
+        per_seed,
+        **_spread([s.value for s in per_seed]),
+        pooled=PooledAccuracy(correct, labelled, correct / labelled if labelled else None),
+        models=sorted({f"{d} + {c}" for d, c in models}),
+        tiny_models=sorted(tiny),
+    )
 
 
 def _run_result(run: Run, plan: Plan) -> RunResult | None:
@@ -214,8 +218,13 @@ def _success(con, plan: Plan, cell: Cell) -> Success:
     runs, missing, empty = [], [], []
     for run in (r for r in plan.runs() if r.cell.id == cell.id):
         result = _run_result(run, plan)
-        if result is None and run.retrieval_task and not con.execute(
-                RETRIEVED_SQL, {"task": run.retrieval_task, "dataset": run.dataset.name}).fetchall()[0][0]:
+        if (
+            result is None
+            and run.retrieval_task
+            and not con.execute(RETRIEVED_SQL, {"task": run.retrieval_task, "dataset": run.dataset.name}).fetchall()[0][
+                0
+            ]
+        ):
             empty.append(str(run.out))
             continue
         if result is None or result.rate is None:
@@ -223,12 +232,24 @@ def _success(con, plan: Plan, cell: Cell) -> Success:
             continue
         runs.append(result)
     successes, trials = sum(r.successes for r in runs), sum(r.trials for r in runs)
-    pooled = PooledSuccess(successes, trials, successes / trials if trials else None,
-                           list(wilson_interval(successes, trials)) if trials else None)
+    pooled = PooledSuccess(
+        successes,
+        trials,
+        successes / trials if trials else None,
+        list(wilson_interval(successes, trials)) if trials else None,
+    )
     tiny = any((r.selection.get("retrieval") or {}).get("is_tiny_random") for r in runs)
-    return Success(runs, **_spread([r.rate for r in runs]), pooled=pooled, outcomes=_outcomes(runs),
-                   missing=missing, nothing_retrieved=empty, steps=sorted({r.steps for r in runs}),
-                   train_wall_s=round(sum(r.train_wall_s for r in runs), 1), tiny=tiny)
+    return Success(
+        runs,
+        **_spread([r.rate for r in runs]),
+        pooled=pooled,
+        outcomes=_outcomes(runs),
+        missing=missing,
+        nothing_retrieved=empty,
+        steps=sorted({r.steps for r in runs}),
+        train_wall_s=round(sum(r.train_wall_s for r in runs), 1),
+        tiny=tiny,
+    )
 
 
 def _outcomes(runs: list[RunResult]) -> dict[str, int] | None:
@@ -248,17 +269,29 @@ def _selected(success: Success) -> str:
     if br:
         from_successes = br["count_retrieved_from_successes"] / br["count_retrieved"] if br["count_retrieved"] else 0.0
         prior_successes = br["count_prior_pairs_from_successes"] / br["count_prior_pairs"]
-        text = (f"D_t {s['task_data']['count_episodes']} ep + {br['fraction_retrieved']:.0%} of prior pairs "
-                f"from {br['count_episodes_contributing']} ep; {from_successes:.0%} of them from successful ep "
-                f"(prior: {prior_successes:.0%})")
+        text = (
+            f"D_t {s['task_data']['count_episodes']} ep + {br['fraction_retrieved']:.0%} of prior pairs "
+            f"from {br['count_episodes_contributing']} ep; {from_successes:.0%} of them from successful ep "
+            f"(prior: {prior_successes:.0%})"
+        )
     return text
 
 
 def _cell(con, plan: Plan, cell: Cell) -> CellResult:
-    result = CellResult(cell.id, cell.table.name, cell.group.name, cell.row.name, cell.row.method, cell.row.models,
-                        cell.row.crop, {"accuracy": cell.row.paper_accuracy.get(cell.group.name),
-                                        "success": cell.row.paper_success.get(cell.group.name)},
-                        command(plan, cell.id))
+    result = CellResult(
+        cell.id,
+        cell.table.name,
+        cell.group.name,
+        cell.row.name,
+        cell.row.method,
+        cell.row.models,
+        cell.row.crop,
+        {
+            "accuracy": cell.row.paper_accuracy.get(cell.group.name),
+            "success": cell.row.paper_success.get(cell.group.name),
+        },
+        command(plan, cell.id),
+    )
     if cell.retrieves:
         result.accuracy = _accuracy(con, plan, cell)
     if cell.trains:
@@ -272,11 +305,21 @@ def collect(warehouse: Warehouse, plan: Plan) -> Results:
     with db.read(warehouse) as con:
         cells = [_cell(con, plan, cell) for cell in plan.cells]
     experiment = plan.experiment
-    tables = [TableResult(t.name, t.title, t.note, list(t.columns), [g.name for g in t.groups], [r.name for r in t.rows])
-              for t in experiment.tables.values() if any(c.table is t for c in plan.cells)]  # --only's
-    return Results(experiment.name, experiment.preset, str(experiment.path),
-                   {**vars(experiment.sizes), "episodes": experiment.sizes.episodes}, str(experiment.train_config),
-                   tables, cells, comparisons(cells))
+    tables = [
+        TableResult(t.name, t.title, t.note, list(t.columns), [g.name for g in t.groups], [r.name for r in t.rows])
+        for t in experiment.tables.values()
+        if any(c.table is t for c in plan.cells)
+    ]  # --only's
+    return Results(
+        experiment.name,
+        experiment.preset,
+        str(experiment.path),
+        {**vars(experiment.sizes), "episodes": experiment.sizes.episodes},
+        str(experiment.train_config),
+        tables,
+        cells,
+        comparisons(cells),
+    )
 
 
 def comparisons(cells: list[CellResult]) -> list[Comparison]:
@@ -292,8 +335,11 @@ def comparisons(cells: list[CellResult]) -> list[Comparison]:
             if other is None:
                 continue
             rates = {(r.dataset_seed, r.train_seed): r.rate for r in other.success.per_run}
-            pairs = [(r.rate, rates[(r.dataset_seed, r.train_seed)]) for r in c.success.per_run
-                     if (r.dataset_seed, r.train_seed) in rates]
+            pairs = [
+                (r.rate, rates[(r.dataset_seed, r.train_seed)])
+                for r in c.success.per_run
+                if (r.dataset_seed, r.train_seed) in rates
+            ]
             if not pairs:
                 continue
             above, below = sum(a > b for a, b in pairs), sum(a < b for a, b in pairs)

@@ -169,8 +169,10 @@ def load(path: Path | str, preset: str) -> Experiment:
         _fail(str(path), f"no preset {preset!r} (presets: {', '.join(sorted(presets))})")
     sizes = build(Sizes, presets[preset], f"experiment {path} [presets.{preset}]")
     datasets = {name: _dataset(name, d) for name, d in spec["datasets"].items()}
-    models = {name: replace(build(ModelSpec, m, f"experiment {path} [models.{name}]"), name=name)
-              for name, m in spec.get("models", {}).items()}
+    models = {
+        name: replace(build(ModelSpec, m, f"experiment {path} [models.{name}]"), name=name)
+        for name, m in spec.get("models", {}).items()
+    }
     tables = {name: _table(name, t, datasets, models) for name, t in spec["tables"].items()}
     unknown, missing = set(sizes.episodes) - set(datasets), sorted(set(datasets) - set(sizes.episodes))
     if unknown:

@@ -80,20 +80,37 @@ class Plan:
     def instance(self, spec_name: str, seed: int) -> Instance:
         spec = self.experiment.datasets[spec_name]
         folder = self.data_dir / f"{spec_name}_d{seed}"
-        return Instance(spec_name, spec.tasks, seed, f"{self.prefix}_{spec_name}_d{seed}",
-                        tuple(folder / f"{t}.hdf5" for t in spec.tasks), spec.episodes, spec.success_fraction, spec.noise)
+        return Instance(
+            spec_name,
+            spec.tasks,
+            seed,
+            f"{self.prefix}_{spec_name}_d{seed}",
+            tuple(folder / f"{t}.hdf5" for t in spec.tasks),
+            spec.episodes,
+            spec.success_fraction,
+            spec.noise,
+        )
 
     def expert(self, task: str, seed: int) -> Instance:
-        return Instance(f"{task}_expert", (task,), EXPERT_SEED_OFFSET + seed, f"{self.prefix}_{task}_expert_d{seed}",
-                        (self.data_dir / f"{task}_expert_d{seed}.hdf5",), self.experiment.sizes.task_episodes, 1.0,
-                        self.experiment.datasets[self._dataset_of(task)].noise)
+        return Instance(
+            f"{task}_expert",
+            (task,),
+            EXPERT_SEED_OFFSET + seed,
+            f"{self.prefix}_{task}_expert_d{seed}",
+            (self.data_dir / f"{task}_expert_d{seed}.hdf5",),
+            self.experiment.sizes.task_episodes,
+            1.0,
+            self.experiment.datasets[self._dataset_of(task)].noise,
+        )
 
     def _dataset_of(self, task: str) -> str:
         return next(name for name, d in self.experiment.datasets.items() if task in d.tasks)
 
     def retrieval_task(self, cell: Cell) -> str:
         """The experiment's own task for a retrieved row: the catalog task with the row's models and crop."""
-        return f"{self.experiment.name}_{cell.group.task}_{cell.row.models}" + ("_whole" if cell.row.crop == "whole" else "")
+        return f"{self.experiment.name}_{cell.group.task}_{cell.row.models}" + (
+            "_whole" if cell.row.crop == "whole" else ""
+        )
 
     def instances(self) -> list[Instance]:
         """Every dataset instance the kept cells use, once, in file order."""
@@ -105,8 +122,12 @@ class Plan:
 
     def rendered(self) -> set[str]:
         """Warehouse names of the instances whose last frames a retrieval scores."""
-        return {self.instance(c.group.dataset, s).name for c in self.cells if c.retrieves
-                for s in self.experiment.sizes.dataset_seeds}
+        return {
+            self.instance(c.group.dataset, s).name
+            for c in self.cells
+            if c.retrieves
+            for s in self.experiment.sizes.dataset_seeds
+        }
 
     def experts(self) -> list[Instance]:
         tasks = dict.fromkeys(c.group.task for c in self.cells if c.row.method == "behavior_retrieval" and c.trains)
@@ -125,11 +146,18 @@ class Plan:
     def runs(self) -> list[Run]:
         sizes = self.experiment.sizes
         return [
-            Run(cell, self.instance(cell.group.dataset, d),
+            Run(
+                cell,
+                self.instance(cell.group.dataset, d),
                 self.expert(cell.group.task, d) if cell.row.method == "behavior_retrieval" else None,
-                self.retrieval_task(cell) if cell.retrieves else None, t,
-                self.runs_dir / cell.id / f"d{d}_t{t}")
-            for cell in self.cells if cell.trains for d in sizes.dataset_seeds for t in sizes.train_seeds
+                self.retrieval_task(cell) if cell.retrieves else None,
+                t,
+                self.runs_dir / cell.id / f"d{d}_t{t}",
+            )
+            for cell in self.cells
+            if cell.trains
+            for d in sizes.dataset_seeds
+            for t in sizes.train_seeds
         ]
 
 

@@ -54,11 +54,15 @@ class ExperimentSummary:
     failed: list[str] = field(default_factory=list)
 
     def __str__(self) -> str:
-        lines = [f"experiment {self.name} ({self.preset}): {self.cells} cell(s), {self.runs} training run(s) in "
-                 f"{self.seconds:.0f} s; results: {', '.join(map(str, self.written))}"]
+        lines = [
+            f"experiment {self.name} ({self.preset}): {self.cells} cell(s), {self.runs} training run(s) in "
+            f"{self.seconds:.0f} s; results: {', '.join(map(str, self.written))}"
+        ]
         if self.tiny:
-            lines.append("NOTE: rows marked TINY come from tiny random-weight models (no model hub here): "
-                         "their retrieval figures are meaningless")
+            lines.append(
+                "NOTE: rows marked TINY come from tiny random-weight models (no model hub here): "
+                "their retrieval figures are meaningless"
+            )
         lines += [f"FAILED: {f}" for f in self.failed]
         return "\n".join(lines)
 
@@ -109,8 +113,16 @@ def run_experiment(warehouse: Warehouse, job: ExperimentJob, progress: bool = Tr
     _stage("results")
     collected = collect.collect(warehouse, plan)
     written = results.write(collected, folder)
-    summary = ExperimentSummary(experiment.name, experiment.preset, len(plan.cells), len(runs),
-                                time.perf_counter() - started, written, collected.tiny, failed)
+    summary = ExperimentSummary(
+        experiment.name,
+        experiment.preset,
+        len(plan.cells),
+        len(runs),
+        time.perf_counter() - started,
+        written,
+        collected.tiny,
+        failed,
+    )
     if failed:
         raise ZsbrError(f"{summary}\n{len(failed)} run(s) failed; rerun the same command to continue")
     return summary

@@ -13,12 +13,13 @@ from pathlib import Path
 
 import h5py
 
-from zsbr.storage import db
 from zsbr.errors import ZsbrError
 from zsbr.experiment.plan import Instance, Plan, Run
+from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
 
 NOTHING_RETRIEVED = "the retrieval chose no episodes"
+
 
 def _attr(path: Path, name: str) -> dict | None:
     try:
@@ -36,8 +37,15 @@ def generate(instance: Instance, workers: int, progress: bool) -> list[str]:
 
     lines = []
     for task, path in zip(instance.tasks, instance.files):
-        config = GenerateConfig(task=task, episodes=instance.episodes, out=str(path), seed=instance.seed,
-                                workers=workers, noise=instance.noise, success_fraction=instance.success_fraction)
+        config = GenerateConfig(
+            task=task,
+            episodes=instance.episodes,
+            out=str(path),
+            seed=instance.seed,
+            workers=workers,
+            noise=instance.noise,
+            success_fraction=instance.success_fraction,
+        )
         made = _attr(path, CONFIG_ATTR)
         if made is not None and _same_file(made, asdict(config)):
             lines.append(f"{path}: generated already")
@@ -73,8 +81,11 @@ def ingest(warehouse: Warehouse, instance: Instance, progress: bool) -> list[str
     from zsbr.ingest import IngestConfig, ingest_source
 
     return [
-        str(ingest_source(warehouse, IngestConfig("robomimic", str(path), instance.name, episode_prefix=prefix),
-                          progress=progress))
+        str(
+            ingest_source(
+                warehouse, IngestConfig("robomimic", str(path), instance.name, episode_prefix=prefix), progress=progress
+            )
+        )
         for path, prefix in zip(instance.files, instance.episode_prefixes)
     ]
 
@@ -98,8 +109,16 @@ def retrieve(warehouse: Warehouse, plan: Plan, cell, instance: Instance) -> str:
     model = plan.experiment.models[cell.row.models]
     name = plan.retrieval_task(cell)
     with db.write(warehouse) as con:
-        task = replace(get_task(con, cell.group.task), name=name, detector=model.detector, clip=model.clip,
-                       threshold=model.threshold, crop=cell.row.crop, camera=plan.experiment.camera, origin="user")
+        task = replace(
+            get_task(con, cell.group.task),
+            name=name,
+            detector=model.detector,
+            clip=model.clip,
+            threshold=model.threshold,
+            crop=cell.row.crop,
+            camera=plan.experiment.camera,
+            origin="user",
+        )
         current = [t for t in _user_tasks(con) if t.name == name]
         if current != [task]:
             add_task(con, task, replace=True)
@@ -134,8 +153,14 @@ def train_config(run: Run, plan: Plan):
 
     extra = {"task_data": run.expert.name} if run.expert else {}
     sizes = plan.experiment.sizes
-    config = build_config(run.dataset.name, run.cell.row.method, run.retrieval_task, plan.experiment.train_config,
-                          steps=sizes.steps, **extra)
+    config = build_config(
+        run.dataset.name,
+        run.cell.row.method,
+        run.retrieval_task,
+        plan.experiment.train_config,
+        steps=sizes.steps,
+        **extra,
+    )
     config = replace(config, run=replace(config.run, seed=run.train_seed))
     if run.expert and sizes.vae_steps:
         config = replace(config, behavior_retrieval=replace(config.behavior_retrieval, vae_steps=sizes.vae_steps))
@@ -144,8 +169,10 @@ def train_config(run: Run, plan: Plan):
 
 def count_retrieved(warehouse: Warehouse, run: Run) -> int:
     with db.read(warehouse) as con:
-        return con.execute("SELECT count(*) FROM retrievals WHERE task = $task AND dataset = $dataset AND retrieved",
-                           {"task": run.retrieval_task, "dataset": run.dataset.name}).fetchall()[0][0]
+        return con.execute(
+            "SELECT count(*) FROM retrievals WHERE task = $task AND dataset = $dataset AND retrieved",
+            {"task": run.retrieval_task, "dataset": run.dataset.name},
+        ).fetchall()[0][0]
 
 
 def _differences(made: dict, wanted: dict, prefix: str = "") -> list[str]:
@@ -174,7 +201,9 @@ def train(warehouse: Warehouse, run: Run, plan: Plan, progress: bool) -> str:
         made = TrainConfig.from_dict(json.loads(saved.read_text()), str(saved))
         changed = _differences(made.to_dict(), config.to_dict())
         if changed:
-            raise ZsbrError(f"{run.out} was trained with another {', '.join(changed)}: rerun with --force {run.cell.id}")
+            raise ZsbrError(
+                f"{run.out} was trained with another {', '.join(changed)}: rerun with --force {run.cell.id}"
+            )
         if (run.out / run_dir.SUMMARY_FILE).is_file():
             return f"{run.out}: trained already"
         if (run.out / run_dir.CHECKPOINT_DIR / run_dir.LAST_CHECKPOINT).is_file():
@@ -202,8 +231,9 @@ def evaluate(run: Run, plan: Plan, progress: bool) -> str:
     if done:
         return f"{run.out}: evaluated already ({done[0].name})"
     env_name = sim_task(run.cell.group.task).env_name if run.dataset.tasks != (run.cell.group.task,) else None
-    job = EvalJobConfig(run=str(run.out), trials=sizes.trials, seed=sizes.eval_seed, horizon=sizes.horizon,
-                        env_name=env_name)
+    job = EvalJobConfig(
+        run=str(run.out), trials=sizes.trials, seed=sizes.eval_seed, horizon=sizes.horizon, env_name=env_name
+    )
     s = evaluate_run(job, progress=progress)["summary"]
     return f"{run.out}: success {s['successes']}/{s['trials']} on {s['env_name']}"
 

@@ -15,7 +15,10 @@ def register(subparsers, common) -> None:
     )
     add_flags(parser, ExportConfig, ("task", "dataset"))
     parser.add_argument(  # `--to FORMAT OUT` as one option: argparse (< 3.12) cannot take OUT after options
-        "--to", required=True, nargs="+", metavar=("FORMAT", "OUT"),
+        "--to",
+        required=True,
+        nargs="+",
+        metavar=("FORMAT", "OUT"),
         help=f"{' | '.join(FORMATS)}, then the file to write (none with --in-place): robomimic, the source HDF5 "
         "+ mask/zsbr_<task>; episodes, .json or .csv; parquet",
     )

@@ -22,10 +22,29 @@ from zsbr.storage.atomic import atomic_output
 
 FORMAT = "zsbr-episodes"
 FORMAT_VERSION = 1
-RECORD_FIELDS = ("episode_id", "episode_index", "source_id", "source_episode", "margin", "detected", "retrieved",
-                 "success_label")
-CSV_FIELDS = ("dataset", "task", *RECORD_FIELDS, "detector_key", "detector", "clip_key", "clip", "detect_prompts",
-              "success_prompts", "failure_prompts", "is_tiny_random")
+RECORD_FIELDS = (
+    "episode_id",
+    "episode_index",
+    "source_id",
+    "source_episode",
+    "margin",
+    "detected",
+    "retrieved",
+    "success_label",
+)
+CSV_FIELDS = (
+    "dataset",
+    "task",
+    *RECORD_FIELDS,
+    "detector_key",
+    "detector",
+    "clip_key",
+    "clip",
+    "detect_prompts",
+    "success_prompts",
+    "failure_prompts",
+    "is_tiny_random",
+)
 
 
 def write_episodes(export: RetrievalExport, target: Path) -> list[str]:
@@ -57,13 +76,15 @@ def episodes_document(export: RetrievalExport, records: list[dict]) -> dict:
     sources = []
     for source_id, source_format in formats.items():
         chosen = [r for r in records if r["source_id"] == source_id and r["retrieved"]]
-        sources.append({
-            "source_id": source_id,
-            "source_uri": uris[source_id],
-            "source_format": source_format,
-            "episode_ids": [r["episode_id"] for r in chosen],
-            "episode_index": [r["episode_index"] for r in chosen] if source_format == "lerobot" else None,
-        })
+        sources.append(
+            {
+                "source_id": source_id,
+                "source_uri": uris[source_id],
+                "source_format": source_format,
+                "episode_ids": [r["episode_id"] for r in chosen],
+                "episode_index": [r["episode_index"] for r in chosen] if source_format == "lerobot" else None,
+            }
+        )
     one_lerobot = len(sources) == 1 and sources[0]["source_format"] == "lerobot"
     return {
         "format": FORMAT,

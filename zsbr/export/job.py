@@ -58,6 +58,13 @@ def run_export(warehouse: Warehouse, config: ExportConfig) -> ExportSummary:
         print(f"WARNING: {LIVE_TASK_NOTE}", file=sys.stderr, flush=True)
     header = export.provenance()
     return ExportSummary(
-        config.task, config.dataset, config.to, str(path), header["count_scored"], header["count_retrieved"],
-        time.perf_counter() - started, export.is_tiny_random, details,
+        config.task,
+        config.dataset,
+        config.to,
+        str(path),
+        header["count_scored"],
+        header["count_retrieved"],
+        time.perf_counter() - started,
+        export.is_tiny_random,
+        details,
     )

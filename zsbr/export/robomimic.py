@@ -66,8 +66,9 @@ def export_robomimic(export: RetrievalExport, config: ExportConfig) -> tuple[Pat
     return target, lines
 
 
-def prepare(export: RetrievalExport, config: ExportConfig, sources: dict[str, Source], path: Path,
-            uri: str | None) -> tuple[str, dict[str, int], dict[str, list[str]]]:
+def prepare(
+    export: RetrievalExport, config: ExportConfig, sources: dict[str, Source], path: Path, uri: str | None
+) -> tuple[str, dict[str, int], dict[str, list[str]]]:
     """Check the file against the dataset; the source it is, its demos and the masks to write."""
     demos = file_demos(path)
     uri = uri or match_source(path, demos, sources, config.dataset)
@@ -167,8 +168,10 @@ def match_source(path: Path, demos: dict[str, int], sources: dict[str, Source], 
             f"{path}: its demos are those of none of dataset {dataset!r}'s {len(sources)} sources "
             f"({describe(sources)}): pass the file that was ingested"
         )
-    raise ZsbrError(f"{path}: its demos match {len(matches)} sources of dataset {dataset!r} ({', '.join(matches)}): "
-                    "pass one of those paths as --source")
+    raise ZsbrError(
+        f"{path}: its demos match {len(matches)} sources of dataset {dataset!r} ({', '.join(matches)}): "
+        "pass one of those paths as --source"
+    )
 
 
 def check_demos(path: Path, demos: dict[str, int], source: Source, dataset: str) -> None:
@@ -190,8 +193,11 @@ def check_demos(path: Path, demos: dict[str, int], source: Source, dataset: str)
 
 def mask_members(export: RetrievalExport, uri: str, order: list[str], key: str) -> dict[str, list[str]]:
     """key -> retrieved demo names, key_failure -> the other scored demos of the source; file order."""
-    rows = [r for r in export.rows.select(["source_uri", "source_episode", "retrieved"]).to_pylist()
-            if r["source_uri"] == uri]
+    rows = [
+        r
+        for r in export.rows.select(["source_uri", "source_episode", "retrieved"]).to_pylist()
+        if r["source_uri"] == uri
+    ]
     if not rows:
         raise ZsbrError(
             f"no retrievals for task {export.task.name!r} on the episodes of {uri} (dataset "

@@ -23,12 +23,19 @@ class IngestConfig:
     episode_prefix: str = option(
         "", help="prefix for episode ids, to keep several sources of one dataset apart (default: none)"
     )
-    png_level: int = option(0, help="zlib level of encoded PNG frames (default %(default)s: Parquet's zstd compresses them)")
-    frames: str = option(
-        "last", help="LeRobot: steps that get frames rows, embed's rule: last, stride:N, all, steps:I,J (default %(default)s)"
+    png_level: int = option(
+        0, help="zlib level of encoded PNG frames (default %(default)s: Parquet's zstd compresses them)"
     )
-    camera: str = option("", help="LeRobot: one image / video feature, e.g. observation.images.top (default: every camera)")
-    skip_missing_videos: bool = option(False, help="LeRobot: ingest episodes whose MP4 is missing, without their frames")
+    frames: str = option(
+        "last",
+        help="LeRobot: steps that get frames rows, embed's rule: last, stride:N, all, steps:I,J (default %(default)s)",
+    )
+    camera: str = option(
+        "", help="LeRobot: one image / video feature, e.g. observation.images.top (default: every camera)"
+    )
+    skip_missing_videos: bool = option(
+        False, help="LeRobot: ingest episodes whose MP4 is missing, without their frames"
+    )
 
     def __post_init__(self):
         if self.format not in FORMATS:

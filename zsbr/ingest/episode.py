@@ -31,7 +31,9 @@ class FrameBlock:
             return pa.array(self.images, pa.binary())
         n, size = self.images.shape
         offsets = pa.py_buffer((np.arange(n + 1, dtype=np.int64) * size).astype(np.int32))
-        return pa.BinaryArray.from_buffers(pa.binary(), n, [None, offsets, pa.py_buffer(np.ascontiguousarray(self.images))])
+        return pa.BinaryArray.from_buffers(
+            pa.binary(), n, [None, offsets, pa.py_buffer(np.ascontiguousarray(self.images))]
+        )
 
 
 @dataclass

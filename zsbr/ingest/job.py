@@ -69,12 +69,19 @@ def _up_to_date(warehouse: Warehouse, config: IngestConfig, source: dict) -> Ing
     same = all(manifest.get(k) == source[k] for k in ("config", "fingerprint", "source_format"))
     if not same or manifest.get("format_version") not in READABLE_PARTITION_VERSIONS:
         return None
-    return IngestSummary(config.dataset, source["source_id"], source["source_format"], manifest["counts"], [], 0.0, True)
+    return IngestSummary(
+        config.dataset, source["source_id"], source["source_format"], manifest["counts"], [], 0.0, True
+    )
 
 
 def ingest_source(
-    warehouse: Warehouse, config: IngestConfig, progress: bool = True, force: bool = False, engine: str = "local",
-    workers: int | None = None, address: str | None = None,
+    warehouse: Warehouse,
+    config: IngestConfig,
+    progress: bool = True,
+    force: bool = False,
+    engine: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
 ) -> IngestSummary:
     """Ingest one source; re-ingesting it replaces its earlier rows. Nothing is written on error.
 
@@ -119,6 +126,11 @@ def ingest_source(
         reader.close()
     db.refresh_views(warehouse)  # the first source changes them (the DuckDB CLI reads them as stored)
     return IngestSummary(
-        config.dataset, source_id, reader.format, writer.counts, list(reader.skipped), time.perf_counter() - started,
+        config.dataset,
+        source_id,
+        reader.format,
+        writer.counts,
+        list(reader.skipped),
+        time.perf_counter() - started,
         engine_lines=engine_lines,
     )

@@ -98,8 +98,14 @@ def write_part(config, target: PartTarget, part: int, start: int, stop: int) -> 
                 writer.add(episode)
     finally:
         reader.close()
-    return PartReport(part, f"{socket.gethostname()}:{os.getpid()}", writer.summary, list(reader.skipped),
-                      seconds_read, time.perf_counter() - began)
+    return PartReport(
+        part,
+        f"{socket.gethostname()}:{os.getpid()}",
+        writer.summary,
+        list(reader.skipped),
+        seconds_read,
+        time.perf_counter() - began,
+    )
 
 
 def ray_ingest(config, reader, writer, workers: int | None, address: str | None, on_episodes) -> IngestReport:

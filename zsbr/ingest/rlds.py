@@ -30,7 +30,11 @@ def resolve_version_dir(path: Path) -> Path:
     """Accept the version directory (bc_z/0.1.0) or a dataset directory with one version in it."""
     if all((path / f).is_file() for f in REQUIRED_FILES):
         return path
-    versions = [p for p in path.iterdir() if p.is_dir() and all((p / f).is_file() for f in REQUIRED_FILES)] if path.is_dir() else []
+    versions = (
+        [p for p in path.iterdir() if p.is_dir() and all((p / f).is_file() for f in REQUIRED_FILES)]
+        if path.is_dir()
+        else []
+    )
     if len(versions) == 1:
         return versions[0]
     raise ZsbrError(
@@ -119,7 +123,7 @@ class RldsSource:
         import tensorflow_datasets as tfds
 
         flat = _flatten(dict(_feature_tree(steps_feature)))
-        return [p for p, f in flat.items() if isinstance(f, tfds.features.Text) or getattr(f, "dtype", None) == object]
+        return [p for p, f in flat.items() if isinstance(f, tfds.features.Text) or getattr(f, "dtype", None) == object]  # noqa: E721 (numpy's dtype('O') equals object, is not it)
 
     def __len__(self) -> int:
         return self.num_episodes

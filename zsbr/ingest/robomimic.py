@@ -101,9 +101,7 @@ class RobomimicSource:
             env_kwargs = _json_object(f"{self.path}: data.attrs['env_info']", env_info)
             self.env_meta = json.dumps({"env_name": _text(attrs["env"]), "type": 1, "env_kwargs": env_kwargs})
         else:
-            raise ZsbrError(
-                f"{self.path}: data has neither attribute env_args (robomimic) nor env (raw robosuite)"
-            )
+            raise ZsbrError(f"{self.path}: data has neither attribute env_args (robomimic) nor env (raw robosuite)")
         self.env_name = _json_object(f"{self.path}: data.attrs['env_args']", self.env_meta).get("env_name")
         self.demos = sorted(demos, key=_demo_order)
         self.filter_keys = self._filter_keys(masks)
@@ -222,5 +220,9 @@ def _count_steps(values) -> int | None:
 
 
 def _is_image(values) -> bool:
-    return (isinstance(values, np.ndarray) and values.dtype == np.uint8 and values.ndim == 4
-            and values.shape[-1] in (1, 3, 4))
+    return (
+        isinstance(values, np.ndarray)
+        and values.dtype == np.uint8
+        and values.ndim == 4
+        and values.shape[-1] in (1, 3, 4)
+    )

@@ -23,11 +23,17 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from zsbr import __version__
-from zsbr.storage import check, schemas
 from zsbr.errors import ZsbrError
 from zsbr.ingest.episode import Episode, frames_table, steps_table
+from zsbr.storage import check, schemas
 from zsbr.storage.warehouse import (
-    MANIFEST_FILE, PART_FILE, PARTITION_FORMAT_VERSION, SOURCE_TABLES, TABLE_FILE, Warehouse, table_files,
+    MANIFEST_FILE,
+    PART_FILE,
+    PARTITION_FORMAT_VERSION,
+    SOURCE_TABLES,
+    TABLE_FILE,
+    Warehouse,
+    table_files,
 )
 
 FLUSH_STEPS = 20_000  # rows buffered before a row group is written
@@ -73,8 +79,10 @@ class PartWriter:
 
     def __init__(self, target: PartTarget, part: int | None = None):
         self.target = target
-        self.names = {t: TABLE_FILE.format(table=t) if part is None else PART_FILE.format(table=t, part=part)
-                      for t in SOURCE_TABLES}
+        self.names = {
+            t: TABLE_FILE.format(table=t) if part is None else PART_FILE.format(table=t, part=part)
+            for t in SOURCE_TABLES
+        }
         self.summary = PartSummary()
         self._episode_ids: set[str] = set()
         self._buffers: dict[str, list[pa.Table]] = {table: [] for table in SOURCE_TABLES}
@@ -86,7 +94,7 @@ class PartWriter:
         self._io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="zsbr-parquet")
         self._pending: Future | None = None
 
-    def __enter__(self) -> "PartWriter":
+    def __enter__(self) -> PartWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:
@@ -189,8 +197,9 @@ class PartWriter:
         self._writers.clear()
         for table, name in self.names.items():  # a part without frames still gets a typed, empty file
             if not (self.target.directory / name).exists():
-                pq.write_table(schemas.load(table).arrow_schema().empty_table(), self.target.directory / name,
-                               **PARQUET_OPTIONS)
+                pq.write_table(
+                    schemas.load(table).arrow_schema().empty_table(), self.target.directory / name, **PARQUET_OPTIONS
+                )
         self.summary.seconds_write += time.perf_counter() - began
 
     def abandon(self) -> None:
@@ -228,10 +237,10 @@ class SourceWriter:
         self.counts = PartSummary().counts
         self._episode_ids: set[str] = set()
         self._schemas: dict[str, pa.Schema] = {}
-        self._ingested_at = dt.datetime.now(dt.timezone.utc)
+        self._ingested_at = dt.datetime.now(dt.UTC)
         self._local: PartWriter | None = None
 
-    def __enter__(self) -> "SourceWriter":
+    def __enter__(self) -> SourceWriter:
         self._partition = self.warehouse.partition(self.final)
         self.staging = self._partition.__enter__()
         self.target = PartTarget(self.staging, self.dataset, self.source, self.episode_prefix, self._ingested_at)
@@ -288,7 +297,7 @@ class SourceWriter:
             **self.source,
             "episode_prefix": self.episode_prefix,
             "counts": self.counts,
-            "written_at": dt.datetime.now(dt.timezone.utc).isoformat(),
+            "written_at": dt.datetime.now(dt.UTC).isoformat(),
         }
         (self.staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2, default=str) + "\n")
 

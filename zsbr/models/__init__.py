@@ -58,7 +58,21 @@ def load_clip(model: str | ModelRef, dtype: str = "fp32", device: str = "cpu") -
 
 
 __all__ = [
-    "DEFAULT_CLIP", "DEFAULT_DETECTOR", "TINY_MODELS_DIR", "Candidates", "Clip", "Detector", "DtypeChoice", "ModelRef",
-    "choose_dtype", "detector_family", "dtype_note", "load_clip", "load_detector", "offline_fallback", "register",
-    "resolve_model", "write_tiny_models",
+    "DEFAULT_CLIP",
+    "DEFAULT_DETECTOR",
+    "TINY_MODELS_DIR",
+    "Candidates",
+    "Clip",
+    "Detector",
+    "DtypeChoice",
+    "ModelRef",
+    "choose_dtype",
+    "detector_family",
+    "dtype_note",
+    "load_clip",
+    "load_detector",
+    "offline_fallback",
+    "register",
+    "resolve_model",
+    "write_tiny_models",
 ]

@@ -13,7 +13,9 @@ def register(subparsers, common) -> None:
     tiny.add_argument("--out", default=TINY_MODELS_DIR, help="directory to write clip/, owlvit/, owlv2/ into")
     tiny.set_defaults(func=run_tiny)
     listing = actions.add_parser(
-        "list", parents=[common], help="show the models registered in the warehouse and the embed settings of their caches"
+        "list",
+        parents=[common],
+        help="show the models registered in the warehouse and the embed settings of their caches",
     )
     listing.set_defaults(func=run_list)
 

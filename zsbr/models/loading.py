@@ -205,7 +205,9 @@ def _hub_snapshot(name: str) -> Path:
     except HFValidationError as exc:
         raise ZsbrError(f"model {name!r} is neither a local directory nor a valid hub name") from exc
     except RepositoryNotFoundError as exc:
-        raise ZsbrError(f"model {name!r}: no such (public) model on the Hugging Face hub and no such directory") from exc
+        raise ZsbrError(
+            f"model {name!r}: no such (public) model on the Hugging Face hub and no such directory"
+        ) from exc
     except OSError as exc:  # connection errors and missing cache entries are both OSErrors here
         raise ZsbrError(
             f"model {name!r}: the Hugging Face hub is unreachable and the model is not in the local cache; "

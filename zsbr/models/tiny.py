@@ -42,9 +42,7 @@ def _vocab() -> dict[str, int]:
 def _tokenizer(pad_token: str):
     from transformers import CLIPTokenizer
 
-    return CLIPTokenizer(
-        vocab=_vocab(), merges=[], pad_token=pad_token, model_max_length=_TEXT_POSITIONS
-    )
+    return CLIPTokenizer(vocab=_vocab(), merges=[], pad_token=pad_token, model_max_length=_TEXT_POSITIONS)
 
 
 def _configs(size: str, family: str) -> tuple[dict, dict, int]:

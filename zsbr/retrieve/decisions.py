@@ -51,7 +51,8 @@ def read_decisions(con, task: str, dataset: str) -> Decisions:
         raise ZsbrError(f"no retrievals for task {task!r} on dataset {dataset!r}: run the retrieval first")
     pairs = set(zip(*(rows[c].to_pylist() for c in ("detector_key", "clip_key", "is_tiny_random"))))
     if len(pairs) != 1:
-        raise ZsbrError(f"retrievals for task {task!r} on dataset {dataset!r} mix {len(pairs)} model pairs: "
-                        "rerun the retrieval")
+        raise ZsbrError(
+            f"retrievals for task {task!r} on dataset {dataset!r} mix {len(pairs)} model pairs: rerun the retrieval"
+        )
     detector_key, clip_key, tiny = pairs.pop()
     return Decisions(task, dataset, rows, detector_key, clip_key, bool(tiny))

@@ -61,26 +61,34 @@ def cache_dtype(con, dataset: str, detector_keys: dict, clip_keys: dict, device:
     auto = choose_dtype("auto", device).dtype
     if not cached or auto in cached:
         return auto
-    raise ZsbrError(f"dataset {dataset!r} is cached with these models in {' and '.join(cached)}: choose one with --dtype")
+    raise ZsbrError(
+        f"dataset {dataset!r} is cached with these models in {' and '.join(cached)}: choose one with --dtype"
+    )
 
 
-def choose_pair(pairs: list[CachedPair], task, dataset: str, detector: ModelRef | None,
-                clip: ModelRef | None) -> tuple[str, str]:
+def choose_pair(
+    pairs: list[CachedPair], task, dataset: str, detector: ModelRef | None, clip: ModelRef | None
+) -> tuple[str, str]:
     """(detector, clip) names for the models not given: the one cached pair that fits what was
     given, or among several the task's own; where none fits, the task's (retrieve then says what
     the cache lacks)."""
-    fitting = sorted({
-        (p.detector, p.clip) for p in pairs
-        if (detector is None or p.detector_key in detector.keys().values())
-        and (clip is None or p.clip_key in clip.keys().values())
-    })
+    fitting = sorted(
+        {
+            (p.detector, p.clip)
+            for p in pairs
+            if (detector is None or p.detector_key in detector.keys().values())
+            and (clip is None or p.clip_key in clip.keys().values())
+        }
+    )
     if len(fitting) > 1:
         fitting = [pair for pair in fitting if pair == (task.detector, task.clip)] or fitting
     if len(fitting) > 1:
         listed = "; ".join(f"--detector {d} --clip {c}" for d, c in fitting)
         raise ZsbrError(f"dataset {dataset!r} is cached with several model pairs: choose one ({listed})")
     if not pairs and detector is None and clip is None:
-        raise ZsbrError(f"dataset {dataset!r} has no cached embeddings here: run `zsbr embed --dataset {dataset}` first")
+        raise ZsbrError(
+            f"dataset {dataset!r} has no cached embeddings here: run `zsbr embed --dataset {dataset}` first"
+        )
     return fitting[0] if fitting else (task.detector, task.clip)
 
 

@@ -38,18 +38,18 @@ class RetrieveConfig:
     task: str = option(positional=True, help="the task (a catalog task or one of `zsbr task add`)")
     dataset: str = option(help="the dataset whose cached frames are scored")
     detector: str | None = option(
-        None, help="detector name or directory (default: the one the dataset was embedded with; among several, the task's)"
+        None,
+        help="detector name or directory (default: the one the dataset was embedded with; among several, the task's)",
     )
     clip: str | None = option(None, help="CLIP name or directory (default: likewise)")
     dtype: str = option(
-        CACHE_DTYPE, choices=(CACHE_DTYPE, *DTYPE_CHOICES),
+        CACHE_DTYPE,
+        choices=(CACHE_DTYPE, *DTYPE_CHOICES),
         help="the models' dtype; cache (default): the one the dataset's cache was embedded in",
     )
     device: str = option("cpu", choices=DEVICES, help="where the text encoders run")
     camera: str | None = option(None, help="camera to score (default: the task's, else the only one)")
-    skip_incomplete: bool = option(
-        False, help="write the episodes the cache can answer when some need crops it lacks"
-    )
+    skip_incomplete: bool = option(False, help="write the episodes the cache can answer when some need crops it lacks")
 
     def __post_init__(self):
         check_identifier(self.task, "task name")
@@ -176,13 +176,22 @@ def write_retrievals(con, task: Task, dataset: str) -> int:
     """
     now = datetime.now(UTC)
     decided = [name for name in schemas.load("retrievals").names if name != "computed_at"]
-    decided_by = {"task": task.name, "dataset": dataset, "definition": json.dumps(task.definition()),
-                  "computed_at": now}
+    decided_by = {
+        "task": task.name,
+        "dataset": dataset,
+        "definition": json.dumps(task.definition()),
+        "computed_at": now,
+    }
     with transaction(con):
-        insert(con, "retrieval_tasks", [decided_by], "ON CONFLICT DO UPDATE SET definition = excluded.definition, "
-               "computed_at = excluded.computed_at")
-        con.execute("DELETE FROM retrievals WHERE task = $task AND dataset = $dataset",
-                    {"task": task.name, "dataset": dataset})
+        insert(
+            con,
+            "retrieval_tasks",
+            [decided_by],
+            "ON CONFLICT DO UPDATE SET definition = excluded.definition, computed_at = excluded.computed_at",
+        )
+        con.execute(
+            "DELETE FROM retrievals WHERE task = $task AND dataset = $dataset", {"task": task.name, "dataset": dataset}
+        )
         columns = ", ".join(f'"{name}"' for name in decided)
         return con.execute(
             f"INSERT INTO retrievals BY NAME SELECT {columns}, $now AS computed_at FROM zsbr_decisions WHERE is_complete",

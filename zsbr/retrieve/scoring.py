@@ -41,8 +41,18 @@ SELECT frame_id, 0 AS rank, vector_id FROM frame_embeds
 WHERE dataset = $dataset AND camera = $camera AND clip_key = $clip_key
 """
 
-_COLUMNS = ("frame_id", "rank", "logit", "count_candidates", "crop_sim_success", "crop_sim_failure", "crop_margin",
-            "frame_sim_success", "frame_sim_failure", "frame_margin")
+_COLUMNS = (
+    "frame_id",
+    "rank",
+    "logit",
+    "count_candidates",
+    "crop_sim_success",
+    "crop_sim_failure",
+    "crop_margin",
+    "frame_sim_success",
+    "frame_sim_failure",
+    "frame_margin",
+)
 
 
 @dataclass
@@ -160,27 +170,40 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
         frame_sims = _similarities(vectors.open_file(con, root, "frame_embeds", clip_key), whole_ids, directions)
     else:
         frame_sims = np.full((len(frame_ids), 3), np.nan, np.float32)
-    scores = pa.table({
-        "frame_id": frame_ids, "rank": ranks, "logit": logits, "count_candidates": counts,
-        **{f"crop_{name}": pa.array(crop_sims[:, i], from_pandas=True)
-           for i, name in enumerate(("sim_success", "sim_failure", "margin"))},
-        **{f"frame_{name}": pa.array(frame_sims[:, i], from_pandas=True)
-           for i, name in enumerate(("sim_success", "sim_failure", "margin"))},
-    })
+    scores = pa.table(
+        {
+            "frame_id": frame_ids,
+            "rank": ranks,
+            "logit": logits,
+            "count_candidates": counts,
+            **{
+                f"crop_{name}": pa.array(crop_sims[:, i], from_pandas=True)
+                for i, name in enumerate(("sim_success", "sim_failure", "margin"))
+            },
+            **{
+                f"frame_{name}": pa.array(frame_sims[:, i], from_pandas=True)
+                for i, name in enumerate(("sim_success", "sim_failure", "margin"))
+            },
+        }
+    )
     keys = {"task": task, "dataset": dataset, "camera": camera, "detector_key": detector_key, "clip_key": clip_key}
     con.register("zsbr_frame_scores", scores)
     try:
         with db.transaction(con):
             con.execute(
                 "DELETE FROM frame_scores WHERE task = $task AND dataset = $dataset AND camera = $camera "
-                "AND detector_key = $detector_key AND clip_key = $clip_key", keys,
+                "AND detector_key = $detector_key AND clip_key = $clip_key",
+                keys,
             )
-            con.execute(f"""
+            con.execute(
+                f"""
                 INSERT INTO frame_scores BY NAME
                 SELECT $task AS task, $detector_key AS detector_key, $clip_key AS clip_key, $dataset AS dataset,
-                    $camera AS camera, {', '.join(_COLUMNS)}, now() AS computed_at
+                    $camera AS camera, {", ".join(_COLUMNS)}, now() AS computed_at
                 FROM zsbr_frame_scores
-            """, keys)
+            """,
+                keys,
+            )
     finally:
         con.unregister("zsbr_frame_scores")
     return ScoredFrames(count_frames=len(frame_ids), count_boxes=len(box_frames))
@@ -190,7 +213,8 @@ def score_cached(con, task: str, dataset: str | None = None) -> int:
     """Score `task` over every (dataset, camera, detector, CLIP) the cache holds and its prompts are
     embedded for (or only `dataset`'s); returns how many were scored. Every detector x CLIP pair
     is scored, also one whose crops were never cached together (its rows show no crop)."""
-    scopes = con.execute("""
+    scopes = con.execute(
+        """
         WITH cached AS (SELECT DISTINCT dataset, camera, detector_key FROM boxes WHERE $dataset IS NULL OR dataset = $dataset)
         SELECT cached.dataset, cached.camera, cached.detector_key, clips.clip_key
         FROM cached
@@ -198,7 +222,9 @@ def score_cached(con, task: str, dataset: str | None = None) -> int:
             ON detect.task = $task AND detect.role = 'detect' AND detect.model_key = cached.detector_key
         JOIN task_clip_prompts AS clips ON clips.task = $task
         ORDER BY ALL
-    """, {"task": task, "dataset": dataset}).fetchall()
+    """,
+        {"task": task, "dataset": dataset},
+    ).fetchall()
     for scope_dataset, camera, detector_key, clip_key in scopes:
         score_task(con, task, scope_dataset, camera, detector_key, clip_key)
     return len(scopes)

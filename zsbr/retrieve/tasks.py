@@ -132,7 +132,9 @@ def sync_catalog(con) -> None:
     tasks = catalog_tasks()
     _check_clashes(con, tasks)
     with transaction(con):
-        con.execute("DELETE FROM tasks WHERE origin = 'catalog' AND NOT list_contains($names, name)", {"names": list(tasks)})
+        con.execute(
+            "DELETE FROM tasks WHERE origin = 'catalog' AND NOT list_contains($names, name)", {"names": list(tasks)}
+        )
         if tasks:
             _write(con, list(tasks.values()))
 
@@ -165,8 +167,10 @@ def written_task(con, name: str, dataset: str) -> Task | None:
 
 
 # Said where a retrieval predates the record of the task that decided it (warehouse format 2).
-LIVE_TASK_NOTE = ("this retrieval was written before zsbr recorded the task that decided it: the task shown is the "
-                  "task as it is now, which may differ; rerun `zsbr retrieve` to record it")
+LIVE_TASK_NOTE = (
+    "this retrieval was written before zsbr recorded the task that decided it: the task shown is the "
+    "task as it is now, which may differ; rerun `zsbr retrieve` to record it"
+)
 
 
 def decided_task(con, name: str, dataset: str) -> tuple[Task, bool]:
@@ -197,7 +201,9 @@ def add_task(con, task: Task, replace: bool = False) -> None:
     if task.origin != "user":
         raise ZsbrError(f"task {task.name}: only user tasks are added (catalog tasks live in jobs/tasks.toml)")
     sync_catalog(con)
-    existing = [r[0] for r in con.execute("SELECT origin FROM tasks WHERE name = $name", {"name": task.name}).fetchall()]
+    existing = [
+        r[0] for r in con.execute("SELECT origin FROM tasks WHERE name = $name", {"name": task.name}).fetchall()
+    ]
     if existing == ["catalog"]:
         raise ZsbrError(f"task {task.name!r} is a catalog task (jobs/tasks.toml): choose another name")
     if existing and not replace:

@@ -25,21 +25,27 @@ def register(subparsers, common) -> None:
     )
     gen.add_argument("task", choices=[*SIM_TASKS, "mixed", "demo"])
     gen.add_argument("--out", required=True, help="FILE.hdf5 for a task, a directory for mixed/demo")
-    gen.add_argument("--episodes", type=int, default=None, help=f"per task (default {DEFAULT_EPISODES}; demo {DEMO_EPISODES})")
+    gen.add_argument(
+        "--episodes", type=int, default=None, help=f"per task (default {DEFAULT_EPISODES}; demo {DEMO_EPISODES})"
+    )
     gen.add_argument("--seed", type=int, default=generate_default("seed"))
     gen.add_argument("--workers", type=int, default=generate_default("workers"), help="parallel worker processes")
     gen.add_argument("--noise", type=float, default=generate_default("noise"), help="std of Gaussian action noise")
     gen.add_argument("--success-fraction", type=float, default=generate_default("success_fraction"))
     gen.add_argument("--valid-fraction", type=float, default=generate_default("valid_fraction"))
     gen.add_argument(
-        "--camera-obs", action="append", default=[], metavar="CAMERA",
+        "--camera-obs",
+        action="append",
+        default=[],
+        metavar="CAMERA",
         help="also render CAMERA live into obs/CAMERA_image at every step (slow: ~100 ms a step)",
     )
     gen.add_argument("--camera-size", type=int, default=generate_default("camera_size"))
     gen.set_defaults(func=run_generate)
 
     ren = subparsers.add_parser(
-        "render", parents=[common],
+        "render",
+        parents=[common],
         help="render camera frames from the saved states of a robomimic file or a raw robosuite demo.hdf5",
     )
     ren.add_argument("path", metavar="FILE")
@@ -50,7 +56,8 @@ def register(subparsers, common) -> None:
     ren.add_argument("--size", type=int, default=default_of(RenderConfig, "size"), help="square image size in pixels")
     ren.add_argument("--frames", default="last", help="last | all | stride:N | steps:I,J,...")
     ren.add_argument(
-        "--assets", metavar="DIR",
+        "--assets",
+        metavar="DIR",
         help="raw robosuite files: the robosuite/ folder of the version that recorded them, searched first "
         "for the meshes and textures the recorded model names",
     )
@@ -69,8 +76,11 @@ def run_generate(args) -> int:
     if args.task == "mixed":
         summaries = generate_mixed(args.out, args.episodes or DEFAULT_EPISODES, **options)
     else:
-        summaries = [generate(GenerateConfig(task=args.task, episodes=args.episodes or DEFAULT_EPISODES, out=args.out,
-                                             **options))]
+        summaries = [
+            generate(
+                GenerateConfig(task=args.task, episodes=args.episodes or DEFAULT_EPISODES, out=args.out, **options)
+            )
+        ]
     for summary in summaries:
         print(summary)
     return 0

@@ -128,8 +128,14 @@ def _init_worker(config: GenerateConfig) -> None:
 def _run(index: int) -> Episode:
     config = _worker["config"]
     return run_episode(
-        _worker["env"], _worker["task"], index, config.seed, config.intent_success(index), config.noise,
-        config.camera_obs, config.camera_size,
+        _worker["env"],
+        _worker["task"],
+        index,
+        config.seed,
+        config.intent_success(index),
+        config.noise,
+        config.camera_obs,
+        config.camera_size,
     )
 
 

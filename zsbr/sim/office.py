@@ -39,8 +39,13 @@ class ZsbrOffice(Lift):
         arena.set_origin([0, 0, 0])
         self.cube = BoxObject(name="cube", size=BOX_HALF_SIZE, rgba=BLUE, rng=self.rng)
         self.tray = Bin(
-            name="tray", bin_size=TRAY_SIZE, wall_thickness=TRAY_WALL, transparent_walls=False,
-            use_texture=False, rgba=WHITE, density=2000.0,
+            name="tray",
+            bin_size=TRAY_SIZE,
+            wall_thickness=TRAY_WALL,
+            transparent_walls=False,
+            use_texture=False,
+            rgba=WHITE,
+            density=2000.0,
         )
         self.placement_initializer = SequentialCompositeSampler(name="ObjectSampler")
         for obj, x_range, y_range, rotation in (
@@ -49,9 +54,16 @@ class ZsbrOffice(Lift):
         ):
             self.placement_initializer.append_sampler(
                 UniformRandomSampler(
-                    name=f"{obj.name}Sampler", mujoco_objects=obj, x_range=x_range, y_range=y_range,
-                    rotation=rotation, ensure_object_boundary_in_range=False, ensure_valid_placement=True,
-                    reference_pos=self.table_offset, z_offset=0.002, rng=self.rng,
+                    name=f"{obj.name}Sampler",
+                    mujoco_objects=obj,
+                    x_range=x_range,
+                    y_range=y_range,
+                    rotation=rotation,
+                    ensure_object_boundary_in_range=False,
+                    ensure_valid_placement=True,
+                    reference_pos=self.table_offset,
+                    z_offset=0.002,
+                    rng=self.rng,
                 )
             )
         self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[robot], mujoco_objects=[self.cube, self.tray])

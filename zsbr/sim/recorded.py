@@ -34,11 +34,16 @@ FILE_ATTRS = ("file", "fileback", "filedown", "filefront", "fileleft", "filerigh
 ASSET_DIRS = {"mesh": "meshdir", "skin": "meshdir", "hfield": "meshdir", "texture": "texturedir"}
 # (asset path a recording names, relative to robosuite/, -> the installed robosuite's stand-in, why)
 STAND_INS = (
-    (re.compile(r"models/assets/robots/\w+/meshes/pedestal\.stl"),
-     "models/assets/bases/meshes/rethink_mount/pedestal.stl", "the pedestal mesh is now under bases/"),
-    (re.compile(r"models/assets/robots/(\w+)/meshes/(link\d+)_vis\.stl"),
-     r"models/assets/robots/\1/meshes/\2.stl",
-     "no single-mesh arm visuals ship any more: each link is drawn with its collision mesh"),
+    (
+        re.compile(r"models/assets/robots/\w+/meshes/pedestal\.stl"),
+        "models/assets/bases/meshes/rethink_mount/pedestal.stl",
+        "the pedestal mesh is now under bases/",
+    ),
+    (
+        re.compile(r"models/assets/robots/(\w+)/meshes/(link\d+)_vis\.stl"),
+        r"models/assets/robots/\1/meshes/\2.stl",
+        "no single-mesh arm visuals ship any more: each link is drawn with its collision mesh",
+    ),
 )
 # installed textures whose file changed shape since a recording used it: the type robosuite's own
 # object XML now gives them (1.0's cereal.png was a cube map; today's is a 442x640 label)
@@ -78,7 +83,7 @@ class AssetMap:
         if "robosuite" not in parts:
             path = Path(recorded) if Path(recorded).is_absolute() else base / recorded
             return (path if path.is_file() else None), recorded
-        relative = posixpath.normpath("/".join(parts[len(parts) - parts[::-1].index("robosuite"):]))
+        relative = posixpath.normpath("/".join(parts[len(parts) - parts[::-1].index("robosuite") :]))
         for root in (self.extra_dir, self.robosuite_dir):
             if root is not None and (root / relative).is_file():
                 return root / relative, relative
@@ -97,8 +102,10 @@ class AssetMap:
             return ""
         text = "; ".join(sorted(self.repairs))
         if self.stand_ins:
-            text = (f"{len(self.stand_ins)} recorded assets missing from robosuite {_robosuite_version()} "
-                    f"replaced ({text}); pass --assets DIR for the recording's own")
+            text = (
+                f"{len(self.stand_ins)} recorded assets missing from robosuite {_robosuite_version()} "
+                f"replaced ({text}); pass --assets DIR for the recording's own"
+            )
         return text
 
 
@@ -129,8 +136,12 @@ def localize(xml: str, assets: AssetMap, base: Path, where: str) -> str:
                     continue
                 element.set(attr, str(local))
                 kind = INSTALLED_TEXTURE_TYPES.get(reported)
-                if element.tag == "texture" and kind and local == assets.robosuite_dir / reported \
-                        and element.get("type", "cube") != kind[0]:
+                if (
+                    element.tag == "texture"
+                    and kind
+                    and local == assets.robosuite_dir / reported
+                    and element.get("type", "cube") != kind[0]
+                ):
                     element.set("type", kind[0])
                     assets.repairs.add(kind[1])
     listed = 0
@@ -143,7 +154,9 @@ def localize(xml: str, assets: AssetMap, base: Path, where: str) -> str:
     if listed:
         assets.repairs.add("numbers written as Python lists ([0, 0, 0.005]) read as MJCF vectors")
     if missing:
-        shown = ", ".join(sorted(set(missing))[:5]) + (f" and {len(set(missing)) - 5} more" if len(set(missing)) > 5 else "")
+        shown = ", ".join(sorted(set(missing))[:5]) + (
+            f" and {len(set(missing)) - 5} more" if len(set(missing)) > 5 else ""
+        )
         raise ZsbrError(
             f"{where}: the recorded model names {len(set(missing))} asset file(s) that neither robosuite "
             f"{_robosuite_version()} nor --assets has: {shown}; pass --assets DIR (the robosuite/ folder of the "

@@ -153,8 +153,10 @@ class _RecordedScenes:
 def _scenes(path: Path, file: h5py.File, assets: str | None):
     data = file.get("data")
     if not isinstance(data, h5py.Group) or not ("env_args" in data.attrs or "env" in data.attrs):
-        raise ZsbrError(f"{path}: neither a robomimic file (data.attrs['env_args']) nor a raw robosuite "
-                        "demo.hdf5 (data.attrs['env'])")
+        raise ZsbrError(
+            f"{path}: neither a robomimic file (data.attrs['env_args']) nor a raw robosuite "
+            "demo.hdf5 (data.attrs['env'])"
+        )
     if recorded.is_raw_robosuite(data):
         return _RecordedScenes(path, data, assets)
     if assets is not None:
@@ -174,7 +176,9 @@ def render_file(config: RenderConfig, progress: bool = True) -> RenderSummary:
         try:
             shutil.copy(path, tmp_path)  # content and mode: the rewritten file keeps its permissions
         except OSError as exc:
-            raise ZsbrError(f"{path}: cannot write its temporary copy beside it ({exc}); render a writable copy") from exc
+            raise ZsbrError(
+                f"{path}: cannot write its temporary copy beside it ({exc}); render a writable copy"
+            ) from exc
         with h5py.File(tmp_path, "r+") as file:
             scenes = _scenes(path, file, config.assets)
             data = file["data"]

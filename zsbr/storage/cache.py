@@ -36,24 +36,31 @@ def row_schema(table: str) -> TableSchema:
     stored = schemas.load(table)
     columns = tuple(c for c in stored.columns if c[0] not in _STORED_ONLY)
     return TableSchema(
-        table=table, version=stored.version, grain=stored.grain, key=stored.key,
+        table=table,
+        version=stored.version,
+        grain=stored.grain,
+        key=stored.key,
         columns=(*columns, (vectors.VECTOR_COLUMN[table], pa.list_(pa.float32()), False)),
-        extra_prefixes=stored.extra_prefixes, storage="mapper", key_index=False,
+        extra_prefixes=stored.extra_prefixes,
+        storage="mapper",
+        key_index=False,
     )
 
 
 def frame_ids(con, keys: pa.Table) -> pa.Array:
     """The frame_id of each row of `keys` (FRAME_KEY columns), allocating ids for new frames."""
-    con.register("zsbr_frame_rows", keys.select(list(FRAME_KEY)).append_column(
-        "zsbr_row", pa.array(np.arange(keys.num_rows, dtype=np.int64))))
+    con.register(
+        "zsbr_frame_rows",
+        keys.select(list(FRAME_KEY)).append_column("zsbr_row", pa.array(np.arange(keys.num_rows, dtype=np.int64))),
+    )
     try:
         on = " AND ".join(f"k.{c} = r.{c}" for c in FRAME_KEY)
         con.execute(f"""
             INSERT INTO frame_keys
             SELECT (SELECT coalesce(max(frame_id), 0) FROM frame_keys)
-                       + row_number() OVER (ORDER BY first_row), {', '.join(FRAME_KEY)}
+                       + row_number() OVER (ORDER BY first_row), {", ".join(FRAME_KEY)}
             FROM (
-                SELECT {', '.join(FRAME_KEY)}, min(zsbr_row) AS first_row FROM zsbr_frame_rows r
+                SELECT {", ".join(FRAME_KEY)}, min(zsbr_row) AS first_row FROM zsbr_frame_rows r
                 WHERE NOT EXISTS (SELECT 1 FROM frame_keys k WHERE {on})
                 GROUP BY ALL
             )
@@ -73,20 +80,25 @@ def _uncached(con, table: str, rows: pa.Table) -> np.ndarray:
     key = tuple(dict.fromkeys(key))
     ids = rows["frame_id"]
     low, high = pc.min(ids).as_py(), pc.max(ids).as_py()
-    con.register("zsbr_cache_rows", rows.select(list(key)).append_column(
-        "zsbr_row", pa.array(np.arange(rows.num_rows, dtype=np.int64))))
+    con.register(
+        "zsbr_cache_rows",
+        rows.select(list(key)).append_column("zsbr_row", pa.array(np.arange(rows.num_rows, dtype=np.int64))),
+    )
     try:
         on = " AND ".join(f"c.{c} = r.{c}" for c in key)
         # The constant range lets DuckDB skip every row group outside it (frame ids grow with commits).
-        found = con.execute(f"""
+        found = con.execute(
+            f"""
             SELECT r.zsbr_row FROM zsbr_cache_rows r
             WHERE NOT EXISTS (
-                SELECT 1 FROM (SELECT {', '.join(key)} FROM "{table}" WHERE frame_id BETWEEN $low AND $high) c
+                SELECT 1 FROM (SELECT {", ".join(key)} FROM "{table}" WHERE frame_id BETWEEN $low AND $high) c
                 WHERE {on}
             )
-            QUALIFY row_number() OVER (PARTITION BY {', '.join(key)} ORDER BY r.zsbr_row) = 1
+            QUALIFY row_number() OVER (PARTITION BY {", ".join(key)} ORDER BY r.zsbr_row) = 1
             ORDER BY r.zsbr_row
-        """, {"low": low, "high": high}).fetchnumpy()["zsbr_row"]
+        """,
+            {"low": low, "high": high},
+        ).fetchnumpy()["zsbr_row"]
     finally:
         con.unregister("zsbr_cache_rows")
     return np.asarray(found, dtype=np.int64)

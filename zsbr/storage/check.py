@@ -104,7 +104,11 @@ def partition_problem(partition: Path) -> tuple[Path, str] | None:
     except OSError as exc:
         return partition, f"cannot be read: {exc.strerror}"
     missing = [table for table, present in found.items() if not present]
-    return (partition / TABLE_FILES.format(table=missing[0]), f"the partition has no {missing[0]} file") if missing else None
+    return (
+        (partition / TABLE_FILES.format(table=missing[0]), f"the partition has no {missing[0]} file")
+        if missing
+        else None
+    )
 
 
 def _table_of(name: str) -> str | None:
@@ -139,7 +143,8 @@ def warn_left_out(warehouse: Warehouse, damaged: dict[Path, tuple[Path, str]]) -
             f"zsbr: warning: {path} is damaged ({problem}): queries leave out source {partition.name} "
             f"(dataset {partition.parent.name}{size}) and answer without it; "
             f"repair it by re-ingesting: {reingest_command(warehouse, partition)}",
-            file=sys.stderr, flush=True,
+            file=sys.stderr,
+            flush=True,
         )
 
 
@@ -161,10 +166,18 @@ def reingest_command(warehouse: Warehouse, partition: Path) -> str:
     manifest = read_manifest(partition)
     config = manifest.get("config") if isinstance(manifest, dict) else None
     if not isinstance(config, dict) or not config.get("format") or not manifest.get("source_uri"):
-        return (f"`zsbr ingest FORMAT SOURCE --dataset {partition.parent.name} --force` with the source it was made from "
-                f"(its {MANIFEST_FILE} does not say which)")
-    words = ["zsbr", "ingest", str(config["format"]), str(manifest["source_uri"]), "--dataset",
-             str(manifest.get("dataset", partition.parent.name))]
+        return (
+            f"`zsbr ingest FORMAT SOURCE --dataset {partition.parent.name} --force` with the source it was made from "
+            f"(its {MANIFEST_FILE} does not say which)"
+        )
+    words = [
+        "zsbr",
+        "ingest",
+        str(config["format"]),
+        str(manifest["source_uri"]),
+        "--dataset",
+        str(manifest.get("dataset", partition.parent.name)),
+    ]
     for name, flag, default in INGEST_OPTIONS:
         value = config.get(name, default)
         if value == default and type(value) is type(default):
@@ -238,11 +251,23 @@ def _check_partition(warehouse: Warehouse, partition: Path, quick: bool, report:
     else:
         version = manifest.get("format_version")
         if version not in READABLE_PARTITION_VERSIONS:
-            report.problems.append(Problem(partition / MANIFEST_FILE, f"partition format {version!r} is not one this "
-                                           f"zsbr reads ({', '.join(map(str, READABLE_PARTITION_VERSIONS))})", repair))
+            report.problems.append(
+                Problem(
+                    partition / MANIFEST_FILE,
+                    f"partition format {version!r} is not one this "
+                    f"zsbr reads ({', '.join(map(str, READABLE_PARTITION_VERSIONS))})",
+                    repair,
+                )
+            )
         if (manifest.get("dataset"), manifest.get("source_id")) != (partition.parent.name, partition.name):
-            report.problems.append(Problem(partition / MANIFEST_FILE, f"it names dataset {manifest.get('dataset')!r} "
-                                           f"source {manifest.get('source_id')!r}, not this folder's", repair))
+            report.problems.append(
+                Problem(
+                    partition / MANIFEST_FILE,
+                    f"it names dataset {manifest.get('dataset')!r} "
+                    f"source {manifest.get('source_id')!r}, not this folder's",
+                    repair,
+                )
+            )
         counts = manifest.get("counts") if isinstance(manifest.get("counts"), dict) else {}
     try:
         files = table_names(partition)
@@ -272,7 +297,9 @@ def _check_partition(warehouse: Warehouse, partition: Path, quick: bool, report:
         report.rows += rows
         expected = counts.get(table)
         if readable and isinstance(expected, int) and rows != expected:
-            report.problems.append(Problem(partition, f"{table} has {rows} rows, the manifest records {expected}", repair))
+            report.problems.append(
+                Problem(partition, f"{table} has {rows} rows, the manifest records {expected}", repair)
+            )
 
 
 def _check_database(warehouse: Warehouse, open_database, quick: bool, report: Report) -> list[tuple] | None:
@@ -287,9 +314,13 @@ def _check_database(warehouse: Warehouse, open_database, quick: bool, report: Re
 
     try:
         with contextlib.closing(open_database(path)) as con:
-            tables = [r[0] for r in con.execute(
-                "SELECT table_name FROM duckdb_tables() WHERE schema_name = 'main' AND database_name = current_database() "
-                "ORDER BY table_name").fetchall()]
+            tables = [
+                r[0]
+                for r in con.execute(
+                    "SELECT table_name FROM duckdb_tables() WHERE schema_name = 'main' AND database_name = current_database() "
+                    "ORDER BY table_name"
+                ).fetchall()
+            ]
     except (ZsbrError, duckdb.Error) as exc:
         report.problems.append(Problem(path, f"it does not open ({_first_line(exc.__cause__ or exc)})", repair))
         report.database_opens = False
@@ -300,9 +331,14 @@ def _check_database(warehouse: Warehouse, open_database, quick: bool, report: Re
         began = time.monotonic()
         try:
             with contextlib.closing(open_database(path)) as con:
-                columns = [r[0] for r in con.execute(
-                    "SELECT column_name FROM duckdb_columns() WHERE table_name = ? AND database_name = current_database() "
-                    "AND schema_name = 'main'", [table]).fetchall()]
+                columns = [
+                    r[0]
+                    for r in con.execute(
+                        "SELECT column_name FROM duckdb_columns() WHERE table_name = ? AND database_name = current_database() "
+                        "AND schema_name = 'main'",
+                        [table],
+                    ).fetchall()
+                ]
                 reads = "" if quick else "".join(f', max(hash("{c}"))' for c in columns)  # every value is read
                 con.execute(f'SELECT count(*){reads} FROM "{table}"').fetchall()
                 if table == "vector_files":
@@ -330,8 +366,7 @@ def _check_vectors(warehouse: Warehouse, rows: list[tuple] | None, report: Repor
         return
     report.vector_files = 0
     db_path = warehouse.db_path
-    repair = (f"move {db_path} and {folder} aside and re-run `zsbr embed` to rebuild the cache "
-              "(the sources stay intact)")
+    repair = f"move {db_path} and {folder} aside and re-run `zsbr embed` to rebuild the cache (the sources stay intact)"
     for table, model_key, name, dim, dtype, count in rows:
         report.vector_files += 1
         path = folder / name
@@ -340,7 +375,9 @@ def _check_vectors(warehouse: Warehouse, rows: list[tuple] | None, report: Repor
             size = path.stat().st_size
         except FileNotFoundError:
             if count:
-                report.problems.append(Problem(path, f"missing: {count} {table} vectors of {model_key} were committed", repair))
+                report.problems.append(
+                    Problem(path, f"missing: {count} {table} vectors of {model_key} were committed", repair)
+                )
             continue
         except OSError as exc:
             report.problems.append(Problem(path, f"cannot be read: {exc.strerror}", repair))
@@ -348,9 +385,14 @@ def _check_vectors(warehouse: Warehouse, rows: list[tuple] | None, report: Repor
         if expected is None:
             report.notes.append(f"{path}: dtype {dtype!r} unknown to zsbr check; its size was not checked")
         elif size < expected:
-            report.problems.append(Problem(
-                path, f"{size} bytes, fewer than the {expected} its {count} committed {table} vectors "
-                      f"({dim}-d {dtype}) of {model_key} need", repair))
+            report.problems.append(
+                Problem(
+                    path,
+                    f"{size} bytes, fewer than the {expected} its {count} committed {table} vectors "
+                    f"({dim}-d {dtype}) of {model_key} need",
+                    repair,
+                )
+            )
 
 
 def _first_line(exc: BaseException) -> str:

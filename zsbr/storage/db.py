@@ -166,7 +166,9 @@ def _open(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
             if damage or "lock" not in str(exc).lower():
                 raise ZsbrError(damage or f"cannot open {path}: {exc}") from exc
             match = _HOLDER.search(str(exc))
-            holder = f"held by PID {match.group(2)} ({Path(match.group(1)).name})" if match else "held by another process"
+            holder = (
+                f"held by PID {match.group(2)} ({Path(match.group(1)).name})" if match else "held by another process"
+            )
         except duckdb.Error as exc:  # "Corrupt database file: computed checksum ..." is a plain duckdb.Error
             raise ZsbrError(faults.damaged_database(path, exc) or f"cannot open {path}: {exc}") from exc
         waited = time.monotonic() - started

@@ -91,8 +91,10 @@ def damaged_database(path: Path | None, exc: BaseException) -> str | None:
 
 
 def _damaged_source(path: Path, first: str) -> str:
-    return (f"the source file {path} is damaged ({first}): re-ingest its source with `zsbr ingest ... --force` "
-            "(`zsbr check` prints the exact command)")
+    return (
+        f"the source file {path} is damaged ({first}): re-ingest its source with `zsbr ingest ... --force` "
+        "(`zsbr check` prints the exact command)"
+    )
 
 
 def move_database_aside(path: Path) -> str:
@@ -166,7 +168,11 @@ def _memory_message(error: BaseException) -> str | None:
         if "bad allocation" in first:  # the operating system refused, below DuckDB's own limit
             return f"out of memory: {first}: the process may not allocate more{_address_space_limit()}; {_raise_hint()}"
         setting = os.environ.get(MEMORY_LIMIT_ENV_VAR)
-        limit = f"{MEMORY_LIMIT_ENV_VAR}={setting}" if setting else f"DuckDB's default, 80% of RAM ({MEMORY_LIMIT_ENV_VAR} unset)"
+        limit = (
+            f"{MEMORY_LIMIT_ENV_VAR}={setting}"
+            if setting
+            else f"DuckDB's default, 80% of RAM ({MEMORY_LIMIT_ENV_VAR} unset)"
+        )
         return (
             f"out of memory: the query needs more than DuckDB's memory_limit ({limit}): {first}; "
             f"raise it with {MEMORY_LIMIT_ENV_VAR}=<size> (e.g. 8GB) up to what the machine can spare, "

@@ -52,15 +52,19 @@ def _create(table: str, *parts: str) -> str:
 
 
 # Column clauses several formats' statements share (each, once written, frozen like the rest).
-_RETRIEVAL = ('"task" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL, '
-              '"margin" FLOAT, "detected" BOOLEAN NOT NULL, "retrieved" BOOLEAN NOT NULL, '
-              '"detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL')
+_RETRIEVAL = (
+    '"task" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL, '
+    '"margin" FLOAT, "detected" BOOLEAN NOT NULL, "retrieved" BOOLEAN NOT NULL, '
+    '"detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL'
+)
 _RETRIEVAL_FRAME_3 = '"camera" VARCHAR, "step_index" INTEGER, "rank" INTEGER, "score" FLOAT, "is_whole_image" BOOLEAN'
 _RETRIEVALS_KEY = 'PRIMARY KEY ("task", "dataset", "episode_id")'
 _COMPUTED_AT = '"computed_at" TIMESTAMP WITH TIME ZONE NOT NULL'
-_TASK_PROMPTS = ('"name" VARCHAR NOT NULL, "detect_prompts" VARCHAR[] NOT NULL, "success_prompts" VARCHAR[] NOT NULL, '
-                 '"failure_prompts" VARCHAR[] NOT NULL, "detector" VARCHAR NOT NULL, "clip" VARCHAR NOT NULL, '
-                 '"threshold" FLOAT NOT NULL, "frame_rule" VARCHAR NOT NULL')
+_TASK_PROMPTS = (
+    '"name" VARCHAR NOT NULL, "detect_prompts" VARCHAR[] NOT NULL, "success_prompts" VARCHAR[] NOT NULL, '
+    '"failure_prompts" VARCHAR[] NOT NULL, "detector" VARCHAR NOT NULL, "clip" VARCHAR NOT NULL, '
+    '"threshold" FLOAT NOT NULL, "frame_rule" VARCHAR NOT NULL'
+)
 _TASK_RULES = '"crop" VARCHAR NOT NULL, "no_detection_rule" VARCHAR NOT NULL, "origin" VARCHAR NOT NULL'
 
 # The CREATE TABLE statements of each format's derived tables in zsbr.duckdb, frozen.
@@ -102,8 +106,14 @@ FORMAT_TABLES[1] = {  # schemas/*.json at c0a0d5a
             "created_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("model_key", "text")
         )""",
     "retrievals": _create("retrievals", _RETRIEVAL, _COMPUTED_AT, _RETRIEVALS_KEY),
-    "tasks": _create("tasks", _TASK_PROMPTS, '"camera" VARCHAR', _TASK_RULES, '"created_at" TIMESTAMP WITH TIME ZONE NOT NULL',
-                     'PRIMARY KEY ("name")'),
+    "tasks": _create(
+        "tasks",
+        _TASK_PROMPTS,
+        '"camera" VARCHAR',
+        _TASK_RULES,
+        '"created_at" TIMESTAMP WITH TIME ZONE NOT NULL',
+        'PRIMARY KEY ("name")',
+    ),
 }
 
 FORMAT_TABLES[2] = {  # schemas/*.json at 0f92e51 (to 7e270ad^): format 1's, and embed_runs
@@ -129,8 +139,14 @@ FORMAT_TABLES[3] = {  # schemas/*.json at 7e270ad: tasks and retrievals gain col
             "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("task", "dataset")
         )""",
     "retrievals": _create("retrievals", _RETRIEVAL, _RETRIEVAL_FRAME_3, _COMPUTED_AT, _RETRIEVALS_KEY),
-    "tasks": _create("tasks", _TASK_PROMPTS, '"aggregate" VARCHAR NOT NULL, "last_n" INTEGER, "camera" VARCHAR',
-                     _TASK_RULES, '"created_at" TIMESTAMP WITH TIME ZONE NOT NULL', 'PRIMARY KEY ("name")'),
+    "tasks": _create(
+        "tasks",
+        _TASK_PROMPTS,
+        '"aggregate" VARCHAR NOT NULL, "last_n" INTEGER, "camera" VARCHAR',
+        _TASK_RULES,
+        '"created_at" TIMESTAMP WITH TIME ZONE NOT NULL',
+        'PRIMARY KEY ("name")',
+    ),
 }
 
 # Format 2's key/value table (format_version, views_fingerprint).
@@ -156,10 +172,29 @@ def _migrate_1_to_2(con, warehouse) -> None:
 # Format 1's run logs: one JSON line {"config": EmbedConfig, "summary": EmbedSummary} per embed run.
 _LEGACY_RUN_LOGS = "tables/embed/*/runs.jsonl"
 _EMBED_RUNS_2 = (
-    "run_id", "dataset", "camera", "frames", "detector_key", "clip_key", "top_k", "k_crop", "all_patches",
-    "boxes_per_frame", "ranking", "ranking_prompts", "status", "count_selected", "count_planned",
-    "count_box_frames", "count_extended", "boxes_written", "crops_written", "frame_embeds_written",
-    "started_at", "finished_at", "zsbr_version",
+    "run_id",
+    "dataset",
+    "camera",
+    "frames",
+    "detector_key",
+    "clip_key",
+    "top_k",
+    "k_crop",
+    "all_patches",
+    "boxes_per_frame",
+    "ranking",
+    "ranking_prompts",
+    "status",
+    "count_selected",
+    "count_planned",
+    "count_box_frames",
+    "count_extended",
+    "boxes_written",
+    "crops_written",
+    "frame_embeds_written",
+    "started_at",
+    "finished_at",
+    "zsbr_version",
 )
 
 
@@ -200,13 +235,28 @@ def _legacy_run_row(entry: dict, identity: str) -> list:
     ranking = "objectness" if text["detector_key"].startswith("owlv2:") else None
     return [
         "legacy-" + hashlib.sha256(identity.encode()).hexdigest()[:20],
-        text["dataset"], text["camera"], text["frames"], text["detector_key"], text["clip_key"],
-        int(config["top_k"]), int(config["k_crop"]), bool(config["all_patches"]),
-        None, ranking, None, "done",  # boxes_per_frame, ranking, ranking_prompts, status
-        _count(summary.get("count_selected")), _count(summary.get("count_planned")),
-        None, None,  # count_box_frames, count_extended
-        _count(counts.get("boxes")), _count(counts.get("crops")), _count(counts.get("frame_embeds")),
-        None, None, None,  # started_at, finished_at, zsbr_version
+        text["dataset"],
+        text["camera"],
+        text["frames"],
+        text["detector_key"],
+        text["clip_key"],
+        int(config["top_k"]),
+        int(config["k_crop"]),
+        bool(config["all_patches"]),
+        None,
+        ranking,
+        None,
+        "done",  # boxes_per_frame, ranking, ranking_prompts, status
+        _count(summary.get("count_selected")),
+        _count(summary.get("count_planned")),
+        None,
+        None,  # count_box_frames, count_extended
+        _count(counts.get("boxes")),
+        _count(counts.get("crops")),
+        _count(counts.get("frame_embeds")),
+        None,
+        None,
+        None,  # started_at, finished_at, zsbr_version
     ]
 
 
@@ -316,8 +366,11 @@ FORMAT_TABLES[4] = {  # schemas/*.json at the commit that made format 4: vectors
         )""",
 }
 # Format 4's cache tables: the vector column each moves to a file, and whose model names the file.
-_VECTORS_4 = {"boxes": ("class_embed", "detector_key"), "crops": ("image_embed", "clip_key"),
-              "frame_embeds": ("image_embed", "clip_key")}
+_VECTORS_4 = {
+    "boxes": ("class_embed", "detector_key"),
+    "crops": ("image_embed", "clip_key"),
+    "frame_embeds": ("image_embed", "clip_key"),
+}
 _BATCH_4 = 32_768
 
 
@@ -340,14 +393,16 @@ def _migrate_3_to_4(con, warehouse) -> None:
     for table, (vector_column, model_column) in _VECTORS_4.items():
         con.execute(f'ALTER TABLE "{table}" RENAME TO "{table}_format_3"')
         con.execute(FORMAT_TABLES[4][table])
-        models = [r[0] for r in con.execute(f'SELECT DISTINCT "{model_column}" FROM "{table}_format_3" ORDER BY 1').fetchall()]
+        models = [
+            r[0] for r in con.execute(f'SELECT DISTINCT "{model_column}" FROM "{table}_format_3" ORDER BY 1').fetchall()
+        ]
         for model_key in models:
             ids = _move_vectors_4(con, warehouse, table, vector_column, model_column, model_key)
             con.register("zsbr_vector_ids", ids)
             columns = [c for c in _columns(con, table) if c not in ("frame_id", "vector_id")]
             con.execute(f"""
                 INSERT INTO "{table}" BY NAME
-                SELECT {', '.join(f'o."{c}"' for c in columns)}, k.frame_id, v.vector_id
+                SELECT {", ".join(f'o."{c}"' for c in columns)}, k.frame_id, v.vector_id
                 FROM "{table}_format_3" o
                 JOIN zsbr_vector_ids v ON v.row_id = o.rowid
                 JOIN frame_keys k USING ({key})
@@ -362,9 +417,13 @@ def _migrate_3_to_4(con, warehouse) -> None:
 
 
 def _columns(con, table: str) -> list[str]:
-    return [r[0] for r in con.execute(
-        "SELECT column_name FROM duckdb_columns() WHERE table_name = ? AND schema_name = 'main' ORDER BY column_index",
-        [table]).fetchall()]
+    return [
+        r[0]
+        for r in con.execute(
+            "SELECT column_name FROM duckdb_columns() WHERE table_name = ? AND schema_name = 'main' ORDER BY column_index",
+            [table],
+        ).fetchall()
+    ]
 
 
 def _move_vectors_4(con, warehouse, table: str, vector_column: str, model_column: str, model_key: str):

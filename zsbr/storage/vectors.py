@@ -112,9 +112,7 @@ def append(con, root: Path, table: str, model_key: str, vectors: np.ndarray, dty
     if row is None:
         dtype = check_dtype(dtype or DEFAULT_DTYPE)
         name, dim, stored_dtype, count = file_name(table, model_key, dtype), vectors.shape[1], dtype, 0
-        con.execute(
-            "INSERT INTO vector_files VALUES (?, ?, ?, ?, ?, 0)", [table, model_key, name, dim, dtype]
-        )
+        con.execute("INSERT INTO vector_files VALUES (?, ?, ?, ?, ?, 0)", [table, model_key, name, dim, dtype])
     else:
         name, dim, stored_dtype, count = row
         if dtype is not None and stored_dtype != dtype:
@@ -135,7 +133,7 @@ def append(con, root: Path, table: str, model_key: str, vectors: np.ndarray, dty
             os.lseek(fd, committed_bytes, os.SEEK_SET)
             view = memoryview(data)
             while view:
-                view = view[os.write(fd, view):]
+                view = view[os.write(fd, view) :]
             os.fsync(fd)
         except OSError:
             os.ftruncate(fd, committed_bytes)
@@ -192,7 +190,9 @@ class VectorFile:
         with open(self.path, "rb") as file:
             span = mmap.mmap(file.fileno(), length, offset=offset, access=mmap.ACCESS_READ)
             try:
-                mapped = np.frombuffer(span, dtype=np.uint8, count=(high + 1 - low) * self.row_bytes, offset=start - offset)
+                mapped = np.frombuffer(
+                    span, dtype=np.uint8, count=(high + 1 - low) * self.row_bytes, offset=start - offset
+                )
                 block = mapped.reshape(-1, self.row_bytes)
                 block = block if consecutive else block[ids - low]
                 out = self._product(block, matrix)
@@ -208,12 +208,15 @@ class VectorFile:
             return np.array(values, dtype=np.float32) if matrix is None else values @ matrix
         parts = []
         for i in range(0, len(block), _WIDEN_ROWS):
-            rows = block[i: i + _WIDEN_ROWS]
+            rows = block[i : i + _WIDEN_ROWS]
             if self.dtype_name == "int8":
                 scale = np.ascontiguousarray(rows[:, :_SCALE_BYTES]).view("<f4")[:, 0]
                 values = rows[:, _SCALE_BYTES:].view(np.int8).astype(np.float32)
-                parts.append(values * scale[:, None] if matrix is None else
-                             (values @ matrix) * (scale if np.ndim(matrix) == 1 else scale[:, None]))
+                parts.append(
+                    values * scale[:, None]
+                    if matrix is None
+                    else (values @ matrix) * (scale if np.ndim(matrix) == 1 else scale[:, None])
+                )
             else:
                 values = rows.view(self.dtype).astype(np.float32)
                 parts.append(values if matrix is None else values @ matrix)

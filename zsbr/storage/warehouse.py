@@ -156,7 +156,9 @@ class Warehouse:
 
     def partition_lock(self, final: Path):
         """Hold the lock of one partition (re-entrant within a thread)."""
-        return self.named_lock("-".join(final.relative_to(self.root).parts), f"partition {final.relative_to(self.root)}")
+        return self.named_lock(
+            "-".join(final.relative_to(self.root).parts), f"partition {final.relative_to(self.root)}"
+        )
 
     @contextlib.contextmanager
     def named_lock(self, name: str, what: str):

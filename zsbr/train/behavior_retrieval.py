@@ -74,8 +74,14 @@ class Retrieval:
 
     def save(self, directory: Path) -> None:
         with atomic_output(directory / VAE_FILE) as tmp:
-            torch.save({"widths": list(self.vae.widths), "state_dict": self.vae.state_dict(),
-                        "losses": torch.tensor(self.vae_losses)}, tmp)
+            torch.save(
+                {
+                    "widths": list(self.vae.widths),
+                    "state_dict": self.vae.state_dict(),
+                    "losses": torch.tensor(self.vae_losses),
+                },
+                tmp,
+            )
         with atomic_output(directory / SCORES_FILE) as tmp:
             pq.write_table(self.scores, tmp)
         run_dir.write_json(directory / STATS_FILE, self.stats)
@@ -106,10 +112,12 @@ def nearest_distance(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """For each row of `points`, its L2 distance to the nearest row of `targets`."""
     block = max(1, DISTANCE_BLOCK // max(len(targets), 1))
     ends = torch.from_numpy(targets)
-    return np.concatenate([
-        torch.cdist(torch.from_numpy(points[i : i + block]), ends).min(dim=1).values.numpy()
-        for i in range(0, len(points), block)
-    ])
+    return np.concatenate(
+        [
+            torch.cdist(torch.from_numpy(points[i : i + block]), ends).min(dim=1).values.numpy()
+            for i in range(0, len(points), block)
+        ]
+    )
 
 
 def min_max(values: np.ndarray) -> np.ndarray:
@@ -127,8 +135,10 @@ def retrieve(warehouse: Warehouse, config: TrainConfig, progress: bool = True) -
     prior = _pairs(warehouse, config.dataset, prior_episodes, config.data.obs_keys)
     task = _pairs(warehouse, config.task_data, task_episodes, config.data.obs_keys)
     if prior.widths != task.widths:
-        raise ZsbrError(f"task data {config.task_data!r} has obs/action widths {task.widths}, the prior "
-                        f"{config.dataset!r} {prior.widths} (obs keys {config.data.obs_keys}, then the action)")
+        raise ZsbrError(
+            f"task data {config.task_data!r} has obs/action widths {task.widths}, the prior "
+            f"{config.dataset!r} {prior.widths} (obs keys {config.data.obs_keys}, then the action)"
+        )
     started = time.perf_counter()
     vae, losses = train_vae(prior.matrix, prior.widths, section, config.run.seed, progress)
     trained = time.perf_counter()
@@ -136,13 +146,15 @@ def retrieve(warehouse: Warehouse, config: TrainConfig, progress: bool = True) -
     score = min_max(similarity)
     retrieved = score >= section.threshold
     scored = time.perf_counter()
-    scores = pa.table({
-        "episode_id": pa.array(prior.episode_id.tolist(), pa.string()),
-        "step_index": pa.array(prior.step_index, pa.int64()),
-        "similarity": pa.array(similarity, pa.float32()),
-        "score": pa.array(score, pa.float32()),
-        "retrieved": pa.array(retrieved),
-    })
+    scores = pa.table(
+        {
+            "episode_id": pa.array(prior.episode_id.tolist(), pa.string()),
+            "step_index": pa.array(prior.step_index, pa.int64()),
+            "similarity": pa.array(similarity, pa.float32()),
+            "score": pa.array(score, pa.float32()),
+            "retrieved": pa.array(retrieved),
+        }
+    )
     vae_stats = {
         "steps": len(losses),
         "first_loss": float(np.mean(losses[:LOSS_WINDOW])),
@@ -187,8 +199,10 @@ def select(warehouse: Warehouse, config: TrainConfig, retrieval: Retrieval) -> S
     starts = retrieval.retrieved_steps()
     unknown = sorted(set(starts) - set(episodes))
     if unknown:
-        raise ZsbrError(f"the behavior retrieval names {len(unknown)} episode(s) not in dataset {config.dataset!r} "
-                        f"(e.g. {unknown[0]!r}): the prior changed since; start a new run")
+        raise ZsbrError(
+            f"the behavior retrieval names {len(unknown)} episode(s) not in dataset {config.dataset!r} "
+            f"(e.g. {unknown[0]!r}): the prior changed since; start a new run"
+        )
     chosen = of_episodes(config.dataset, config.selection, episodes, list(starts))
     return dataclasses.replace(
         chosen,

@@ -32,8 +32,14 @@ class Checkpoint:
     optimizer_state: dict
 
 
-def save(path: Path, policy: BCRNNGMM, optimizer: torch.optim.Optimizer, config: TrainConfig,
-         normalizer: ObsNormalizer, progress: dict) -> None:
+def save(
+    path: Path,
+    policy: BCRNNGMM,
+    optimizer: torch.optim.Optimizer,
+    config: TrainConfig,
+    normalizer: ObsNormalizer,
+    progress: dict,
+) -> None:
     payload = {
         "format": FORMAT,
         "zsbr_version": __version__,

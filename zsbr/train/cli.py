@@ -18,8 +18,12 @@ def register(subparsers, common) -> None:
     parser.add_argument("--config", type=Path, help=f"TOML/JSON config (default: {DEFAULT_CONFIG_PATH})")
     target = parser.add_mutually_exclusive_group(required=True)
     target.add_argument("--out", type=Path, help="new run directory")
-    target.add_argument("--resume", type=Path, metavar="RUN",
-                        help="continue RUN from its last checkpoint (interrupted, or finished with higher --steps/--epochs)")
+    target.add_argument(
+        "--resume",
+        type=Path,
+        metavar="RUN",
+        help="continue RUN from its last checkpoint (interrupted, or finished with higher --steps/--epochs)",
+    )
     bound = parser.add_mutually_exclusive_group()
     bound.add_argument("--steps", type=int, help="gradient steps (replaces the config's bounds)")
     bound.add_argument("--epochs", type=int, help="passes over the data (replaces the config's bounds)")
@@ -40,12 +44,25 @@ def run(args) -> int:
         missing = [f"--{name}" for name in ("dataset", "selection") if getattr(args, name) is None]
         if missing:
             raise ZsbrError(f"a new run needs {' and '.join(missing)}")
-        config = build_config(args.dataset, args.selection, args.task, args.config or DEFAULT_CONFIG_PATH,
-                              args.steps, args.epochs, args.task_data)
+        config = build_config(
+            args.dataset,
+            args.selection,
+            args.task,
+            args.config or DEFAULT_CONFIG_PATH,
+            args.steps,
+            args.epochs,
+            args.task_data,
+        )
         summary, run_path = train(Warehouse(args.warehouse), config, args.out), args.out
     found = summary.get("behavior_retrieval")
-    retrieved = (f", the {found['fraction_retrieved']:.1%} of {found['count_prior_pairs']} prior pairs retrieved, "
-                 f"+ {found['count_task_steps']} steps of task data {found['task_data']!r}") if found else ""
+    retrieved = (
+        (
+            f", the {found['fraction_retrieved']:.1%} of {found['count_prior_pairs']} prior pairs retrieved, "
+            f"+ {found['count_task_steps']} steps of task data {found['task_data']!r}"
+        )
+        if found
+        else ""
+    )
     print(
         f"trained {summary['selection']} on {summary['count_episodes']} episodes ({summary['count_steps_data']} steps"
         f"{retrieved}) of {summary['dataset']!r}: {summary['steps']} gradient steps, {summary['epochs']} epochs, "

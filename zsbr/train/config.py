@@ -73,9 +73,13 @@ class PolicyConfig:
     def __post_init__(self):
         object.__setattr__(self, "mlp_dims", tuple(self.mlp_dims))
         object.__setattr__(self, "conv_channels", tuple(self.conv_channels))
-        _require(len(self.conv_channels) > 0 and all(c >= 1 for c in self.conv_channels),
-                 f"policy.conv_channels must be positive widths: {self.conv_channels}")
-        _require(self.keypoints >= 1 and self.image_feature_dim >= 1, "policy.keypoints and image_feature_dim must be >= 1")
+        _require(
+            len(self.conv_channels) > 0 and all(c >= 1 for c in self.conv_channels),
+            f"policy.conv_channels must be positive widths: {self.conv_channels}",
+        )
+        _require(
+            self.keypoints >= 1 and self.image_feature_dim >= 1, "policy.keypoints and image_feature_dim must be >= 1"
+        )
         _require(self.rnn_type in ("LSTM", "GRU"), f"policy.rnn_type {self.rnn_type!r} is not LSTM or GRU")
         _require(self.rnn_layers >= 1 and self.rnn_hidden >= 1, "policy.rnn_layers and rnn_hidden must be >= 1")
         _require(all(d >= 1 for d in self.mlp_dims), f"policy.mlp_dims must be positive: {self.mlp_dims}")
@@ -150,14 +154,22 @@ class BehaviorRetrievalConfig:
         object.__setattr__(self, "encoder_dims", tuple(self.encoder_dims))
         object.__setattr__(self, "decoder_dims", tuple(self.decoder_dims))
         _require(self.latent_dim >= 1, f"behavior_retrieval.latent_dim must be >= 1, got {self.latent_dim}")
-        _require(len(self.encoder_dims) > 0 and len(self.decoder_dims) > 0
-                 and all(d >= 1 for d in self.encoder_dims + self.decoder_dims),
-                 "behavior_retrieval.encoder_dims and decoder_dims must be non-empty lists of positive widths")
+        _require(
+            len(self.encoder_dims) > 0
+            and len(self.decoder_dims) > 0
+            and all(d >= 1 for d in self.encoder_dims + self.decoder_dims),
+            "behavior_retrieval.encoder_dims and decoder_dims must be non-empty lists of positive widths",
+        )
         _require(self.kl_weight >= 0, f"behavior_retrieval.kl_weight must be >= 0, got {self.kl_weight}")
-        _require(self.vae_steps >= 1 and self.vae_batch_size >= 1, "behavior_retrieval.vae_steps and vae_batch_size must be >= 1")
+        _require(
+            self.vae_steps >= 1 and self.vae_batch_size >= 1,
+            "behavior_retrieval.vae_steps and vae_batch_size must be >= 1",
+        )
         _require(self.vae_lr > 0, f"behavior_retrieval.vae_lr must be > 0, got {self.vae_lr}")
         _require(0 <= self.threshold <= 1, f"behavior_retrieval.threshold must be in [0, 1], got {self.threshold}")
-        _require(0 < self.task_fraction < 1, f"behavior_retrieval.task_fraction must be in (0, 1), got {self.task_fraction}")
+        _require(
+            0 < self.task_fraction < 1, f"behavior_retrieval.task_fraction must be in (0, 1), got {self.task_fraction}"
+        )
 
     def task_sequences(self, batch_size: int) -> int:
         """Of a batch of `batch_size` sequences, how many come from the task data (at least one of each kind)."""
@@ -171,7 +183,8 @@ class TrainConfig:
     selection: str = option(choices=NAMES, help="which episodes to train on (zsbr.train.methods)")
     task: str | None = option(None, help="retrieval task (for --selection retrieved)")
     task_data: str | None = option(
-        None, metavar="DATASET",
+        None,
+        metavar="DATASET",
         help="dataset of expert task demos (for --selection behavior_retrieval; not part of --dataset)",
     )
     data: DataConfig = field(default_factory=DataConfig)
@@ -189,13 +202,18 @@ class TrainConfig:
             if METHODS[self.selection].needs == name:
                 _require(getattr(self, name) is not None, f"--selection {self.selection} needs {flag}")
             else:
-                _require(getattr(self, name) is None, f"{flag} applies to --selection {owner} only, not {self.selection}")
+                _require(
+                    getattr(self, name) is None, f"{flag} applies to --selection {owner} only, not {self.selection}"
+                )
         if self.task is not None:
             check_identifier(self.task, "task name")
         if self.task_data is not None:
             check_identifier(self.task_data, "task data name")
-            _require(self.task_data != self.dataset, f"--task-data {self.task_data!r} is the prior dataset itself; "
-                     "the task demos must be a separate dataset")
+            _require(
+                self.task_data != self.dataset,
+                f"--task-data {self.task_data!r} is the prior dataset itself; "
+                "the task demos must be a separate dataset",
+            )
 
     @property
     def rnn_reset_every(self) -> int:

@@ -20,17 +20,24 @@ LOW_NOISE_STD = 1e-4
 
 
 class BCRNNGMM(nn.Module):
-    def __init__(self, obs_dims: dict[str, int], action_dim: int, config: PolicyConfig,
-                 image_shapes: dict[str, tuple[int, int, int]] | None = None):
+    def __init__(
+        self,
+        obs_dims: dict[str, int],
+        action_dim: int,
+        config: PolicyConfig,
+        image_shapes: dict[str, tuple[int, int, int]] | None = None,
+    ):
         super().__init__()
         self.obs_dims = dict(obs_dims)
         self.image_shapes = {c: tuple(s) for c, s in (image_shapes or {}).items()}  # camera -> (H, W, 3)
         self.action_dim = action_dim
         self.config = config
-        self.encoders = nn.ModuleDict({
-            camera: ImageEncoder(config.conv_channels, config.keypoints, config.image_feature_dim)
-            for camera in self.image_shapes
-        })
+        self.encoders = nn.ModuleDict(
+            {
+                camera: ImageEncoder(config.conv_channels, config.keypoints, config.image_feature_dim)
+                for camera in self.image_shapes
+            }
+        )
         width = sum(obs_dims.values()) + config.image_feature_dim * len(self.image_shapes)
         rnn = nn.LSTM if config.rnn_type == "LSTM" else nn.GRU
         self.rnn = rnn(width, config.rnn_hidden, config.rnn_layers, batch_first=True)
@@ -44,8 +51,9 @@ class BCRNNGMM(nn.Module):
         self.scale_head = nn.Linear(width, k * a)
         self.logit_head = nn.Linear(width, k)
 
-    def forward(self, obs: torch.Tensor, state=None, low_noise: bool = False,
-                images: dict[str, torch.Tensor] | None = None) -> tuple[GMM, object]:
+    def forward(
+        self, obs: torch.Tensor, state=None, low_noise: bool = False, images: dict[str, torch.Tensor] | None = None
+    ) -> tuple[GMM, object]:
         """obs (B, T, D) and images (camera -> (B, T, H, W, 3) uint8) -> the action mixture at every
         step (batch shape (B, T)) and the RNN state."""
         if self.encoders:
@@ -62,8 +70,13 @@ class BCRNNGMM(nn.Module):
             scales = activation(raw) + self.config.min_std
         return GMM(means, scales, self.logit_head(features)), state
 
-    def loss(self, obs: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None,
-             images: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+    def loss(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        images: dict[str, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         """Mean negative log-likelihood over the (sequence, step)s where `mask` is True; over all of
         them, padding included, without a mask (robomimic's way)."""
         log_prob = self(obs, images=images)[0].log_prob(actions)

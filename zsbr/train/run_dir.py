@@ -1,13 +1,13 @@
 """The layout of a run directory (--out): what training writes and evaluation and compare read.
 
-    config.json             the resolved TrainConfig
-    selection.json          the selected episode ids, counts, retrieval quality, env_meta
-    metrics.jsonl           one line per epoch (and one for a final partial epoch)
-    summary.json            written when training ends
-    checkpoints/            last.pt at every epoch's end (the resume point), step_<N>.pt every few epochs
-    behavior_retrieval/     --selection behavior_retrieval: vae.pt, scores.parquet, retrieval.json
-    eval/<name>.json        one file per evaluation (its config, every trial, the summary)
-    eval/<name>_videos/     optional rollout videos
+config.json             the resolved TrainConfig
+selection.json          the selected episode ids, counts, retrieval quality, env_meta
+metrics.jsonl           one line per epoch (and one for a final partial epoch)
+summary.json            written when training ends
+checkpoints/            last.pt at every epoch's end (the resume point), step_<N>.pt every few epochs
+behavior_retrieval/     --selection behavior_retrieval: vae.pt, scores.parquet, retrieval.json
+eval/<name>.json        one file per evaluation (its config, every trial, the summary)
+eval/<name>_videos/     optional rollout videos
 """
 
 from __future__ import annotations

@@ -27,7 +27,9 @@ class Selection:
     task: str | None
     episode_ids: list[str]  # sorted
     num_steps: dict[str, int]  # of the selected episodes
-    env_metas: list[str] = field(default_factory=list)  # distinct env_meta JSON of the selected episodes, most common first
+    env_metas: list[str] = field(
+        default_factory=list
+    )  # distinct env_meta JSON of the selected episodes, most common first
     dataset_episodes: int = 0
     labelled_successes: int = 0  # among the selected episodes
     # accuracy, precision, recall against success_label where labelled; the models that decided
@@ -67,13 +69,17 @@ class Selection:
             f"({self.total_steps} steps, {self.labelled_successes} labelled successes)"
         )
         if self.retrieval and self.retrieval["accuracy"] is not None:
-            text += f", retrieval accuracy {self.retrieval['accuracy']:.1%} on {self.retrieval['count_labelled']} labelled"
+            text += (
+                f", retrieval accuracy {self.retrieval['accuracy']:.1%} on {self.retrieval['count_labelled']} labelled"
+            )
         if self.retrieval and self.retrieval["is_tiny_random"]:
             text += f" ({TINY_WARNING})"
         if self.behavior_retrieval:
             found = self.behavior_retrieval
-            text += (f", {found['fraction_retrieved']:.1%} of {found['count_prior_pairs']} prior pairs retrieved"
-                     f", with {self.task_part.total_steps} steps of task data {self.task_part.dataset!r}")
+            text += (
+                f", {found['fraction_retrieved']:.1%} of {found['count_prior_pairs']} prior pairs retrieved"
+                f", with {self.task_part.total_steps} steps of task data {self.task_part.dataset!r}"
+            )
         return text
 
 
@@ -128,7 +134,9 @@ class EpisodeSelection:
         return select(warehouse, self.config.dataset, self.config.selection, self.config.task)
 
     @staticmethod
-    def choose(warehouse: Warehouse, dataset: str, episodes: dict[str, dict], task: str | None) -> tuple[list, dict | None]:
+    def choose(
+        warehouse: Warehouse, dataset: str, episodes: dict[str, dict], task: str | None
+    ) -> tuple[list, dict | None]:
         """The chosen episode ids among `episodes` (episode_id -> its row), and what decided them."""
         raise NotImplementedError
 
@@ -168,8 +176,14 @@ class Retrieved(EpisodeSelection):
         return chosen, {**retrieval_quality(decisions, episodes), **models}
 
 
-def of_episodes(dataset: str, selection: str, episodes: dict[str, dict], chosen: list[str], task: str | None = None,
-                retrieval: dict | None = None) -> Selection:
+def of_episodes(
+    dataset: str,
+    selection: str,
+    episodes: dict[str, dict],
+    chosen: list[str],
+    task: str | None = None,
+    retrieval: dict | None = None,
+) -> Selection:
     """The Selection of `chosen` among `episodes` (episode_id -> its row of dataset_episodes)."""
     if not chosen:
         raise ZsbrError(f"--selection {selection} chose no episodes of dataset {dataset!r}")
@@ -190,7 +204,11 @@ def of_episodes(dataset: str, selection: str, episodes: dict[str, dict], chosen:
 
 def retrieval_quality(decisions: dict[str, bool], episodes: dict[str, dict]) -> dict:
     """Accuracy, precision and recall of the decisions against success_label, where labelled."""
-    pairs = [(decisions[e], bool(episodes[e]["success_label"])) for e in decisions if episodes[e]["success_label"] is not None]
+    pairs = [
+        (decisions[e], bool(episodes[e]["success_label"]))
+        for e in decisions
+        if episodes[e]["success_label"] is not None
+    ]
     tp = sum(r and s for r, s in pairs)
     retrieved = sum(r for r, _ in pairs)
     positives = sum(s for _, s in pairs)

@@ -32,11 +32,19 @@ class Batch:
 class Chunk:
     """Episodes laid end to end; `starts` are the rows that start a sequence (every row by default)."""
 
-    def __init__(self, episodes: list[EpisodeArrays], obs_keys: tuple[str, ...], normalizer: ObsNormalizer,
-                 starts: dict[str, np.ndarray] | None = None):
+    def __init__(
+        self,
+        episodes: list[EpisodeArrays],
+        obs_keys: tuple[str, ...],
+        normalizer: ObsNormalizer,
+        starts: dict[str, np.ndarray] | None = None,
+    ):
         self.actions = np.concatenate([e.actions for e in episodes]).astype(np.float32)
         self.obs = np.concatenate(
-            [np.concatenate([normalizer(k, e.obs[k]) for k in obs_keys] or [e.actions[:, :0]], axis=1) for e in episodes]
+            [
+                np.concatenate([normalizer(k, e.obs[k]) for k in obs_keys] or [e.actions[:, :0]], axis=1)
+                for e in episodes
+            ]
         ).astype(np.float32)
         self.images = {c: np.concatenate([e.images[c] for e in episodes]) for c in episodes[0].images}
         lengths = np.array([e.num_steps for e in episodes])
@@ -167,7 +175,9 @@ class SequenceDataset:
         data must fit in memory at once (max_resident_steps)."""
         plan = self._plan(sorted(self.num_steps))
         if len(plan) > 1:
-            raise ZsbrError(f"{self.reader.dataset}: {sum(self.num_steps.values())} steps do not fit in "
-                            f"data.max_resident_steps ({self.max_resident_steps}) for sampling")
+            raise ZsbrError(
+                f"{self.reader.dataset}: {sum(self.num_steps.values())} steps do not fit in "
+                f"data.max_resident_steps ({self.max_resident_steps}) for sampling"
+            )
         chunk = next(self._chunks(plan[0]))
         return chunk.batch(chunk.starts[rng.integers(len(chunk.starts), size=count)], self.seq_length)

@@ -71,20 +71,26 @@ class StepsReader:
         names = set(self._parquet.schema.names)
         missing = [k for k in self.obs_keys if OBS_PREFIX + k not in names]
         if missing:
-            available = sorted(n[len(OBS_PREFIX):] for n in names if n.startswith(OBS_PREFIX))
-            raise ZsbrError(f"dataset {dataset!r} has no observation(s) {missing} (its obs keys: {available}); "
-                            "choose them with [data] obs_keys in a --config file")
+            available = sorted(n[len(OBS_PREFIX) :] for n in names if n.startswith(OBS_PREFIX))
+            raise ZsbrError(
+                f"dataset {dataset!r} has no observation(s) {missing} (its obs keys: {available}); "
+                "choose them with [data] obs_keys in a --config file"
+            )
         self._columns = ["episode_id", "step_index", "action"] + [OBS_PREFIX + k for k in self.obs_keys]
         if cameras:
             stored = self._frames.to_table(columns=["camera"], filter=pads.field("dataset") == dataset)
             available = set(pc.unique(stored.column("camera")).to_pylist())
             unknown = [c for c in cameras if c not in available]
             if unknown:
-                raise ZsbrError(f"dataset {dataset!r} has no frames of camera(s) {unknown} (its cameras: {sorted(available)})")
+                raise ZsbrError(
+                    f"dataset {dataset!r} has no frames of camera(s) {unknown} (its cameras: {sorted(available)})"
+                )
 
     def __repr__(self) -> str:
-        return (f"StepsReader(dataset={self.dataset!r}, obs_keys={self.obs_keys}, cameras={self.cameras}, "
-                f"files={len(self._parquet.files)})")
+        return (
+            f"StepsReader(dataset={self.dataset!r}, obs_keys={self.obs_keys}, cameras={self.cameras}, "
+            f"files={len(self._parquet.files)})"
+        )
 
     def read(self, episode_ids: list[str], num_steps: dict[str, int], images: bool = True) -> list[EpisodeArrays]:
         """The episodes in the order given; each must have exactly num_steps[id] steps 0..n-1 (and,
@@ -112,8 +118,14 @@ class StepsReader:
                     f"{self.dataset}/{episode_id}: steps.parquet holds {end - start} steps, episodes says "
                     f"{expected} (steps must be 0..{expected - 1}); re-ingest the source"
                 )
-            episodes.append(EpisodeArrays(episode_id, {k: v[start:end] for k, v in obs.items()}, actions[start:end],
-                                          {camera: frames[camera, episode_id] for camera in self.cameras if frames}))
+            episodes.append(
+                EpisodeArrays(
+                    episode_id,
+                    {k: v[start:end] for k, v in obs.items()},
+                    actions[start:end],
+                    {camera: frames[camera, episode_id] for camera in self.cameras if frames},
+                )
+            )
         return episodes
 
     def check_frames(self, num_steps: dict[str, int]) -> None:

@@ -49,8 +49,14 @@ class Progress:
     rng_state: dict | None = None  # sampler state at the start of the unfinished epoch, or of the next one
 
     def to_dict(self) -> dict:
-        return {"step": self.step, "samples": self.samples, "epoch": self.epoch, "epoch_batches": self.epoch_batches,
-                "epoch_losses": list(self.epoch_losses), "rng_state": self.rng_state}
+        return {
+            "step": self.step,
+            "samples": self.samples,
+            "epoch": self.epoch,
+            "epoch_batches": self.epoch_batches,
+            "epoch_losses": list(self.epoch_losses),
+            "rng_state": self.rng_state,
+        }
 
 
 def _check_new(out: Path) -> None:
@@ -82,16 +88,25 @@ def _trained_on(selection: dict) -> tuple:
 
 def _sequences(warehouse: Warehouse, config: TrainConfig, selection: Selection, batch_size: int) -> SequenceDataset:
     reader = StepsReader(warehouse, selection.dataset, config.data.obs_keys, config.data.cameras)
-    return SequenceDataset(reader, selection.num_steps, config.data.seq_length, batch_size,
-                           config.data.max_resident_steps, selection.starts)
+    return SequenceDataset(
+        reader,
+        selection.num_steps,
+        config.data.seq_length,
+        batch_size,
+        config.data.max_resident_steps,
+        selection.starts,
+    )
 
 
 def _dataset(warehouse: Warehouse, config: TrainConfig, selection: Selection) -> SequenceDataset | Mixture:
     if selection.task_part is None:
         return _sequences(warehouse, config, selection, config.optim.batch_size)
     task_count = config.behavior_retrieval.task_sequences(config.optim.batch_size)
-    return Mixture(_sequences(warehouse, config, selection, config.optim.batch_size - task_count),
-                   _sequences(warehouse, config, selection.task_part, task_count), task_count)
+    return Mixture(
+        _sequences(warehouse, config, selection, config.optim.batch_size - task_count),
+        _sequences(warehouse, config, selection.task_part, task_count),
+        task_count,
+    )
 
 
 def _optimizer(policy: BCRNNGMM, config: TrainConfig) -> torch.optim.Optimizer:
@@ -120,25 +135,32 @@ def train(warehouse: Warehouse, config: TrainConfig, out: Path, progress: bool =
     if config.data.normalize_obs:
         data.fit_normalizer()
     torch.manual_seed(config.run.seed)
-    policy = BCRNNGMM(data.obs_dims, data.action_dim, config.policy, data.image_shapes).to(torch.device(config.run.device))
+    policy = BCRNNGMM(data.obs_dims, data.action_dim, config.policy, data.image_shapes).to(
+        torch.device(config.run.device)
+    )
     state = Progress(rng_state=np.random.default_rng(config.run.seed).bit_generator.state)
     return _loop(out, config, selection, data, policy, _optimizer(policy, config), state, started, progress)
 
 
-def resume(warehouse: Warehouse, out: Path, steps: int | None = None, epochs: int | None = None,
-           progress: bool = True) -> dict:
+def resume(
+    warehouse: Warehouse, out: Path, steps: int | None = None, epochs: int | None = None, progress: bool = True
+) -> dict:
     """Continue the run in `out` from its last checkpoint, interrupted or finished; --steps or
     --epochs raise its bounds. The selection must still be the one the run started with."""
     out = Path(out)
     started = time.perf_counter()
     last = out / run_dir.CHECKPOINT_DIR / run_dir.LAST_CHECKPOINT
     if not (out / run_dir.CONFIG_FILE).is_file() or not last.is_file():
-        raise ZsbrError(f"--resume {out}: not a run directory with a checkpoint ({run_dir.CONFIG_FILE} and "
-                        f"{run_dir.CHECKPOINT_DIR}/{run_dir.LAST_CHECKPOINT})")
+        raise ZsbrError(
+            f"--resume {out}: not a run directory with a checkpoint ({run_dir.CONFIG_FILE} and "
+            f"{run_dir.CHECKPOINT_DIR}/{run_dir.LAST_CHECKPOINT})"
+        )
     ckpt = checkpoint.load(last)
     if ckpt.progress.get("rng_state") is None:
-        raise ZsbrError(f"--resume {out}: {last} was written by a zsbr that did not save the sampler state; "
-                        "it can be evaluated but not resumed")
+        raise ZsbrError(
+            f"--resume {out}: {last} was written by a zsbr that did not save the sampler state; "
+            "it can be evaluated but not resumed"
+        )
     config = with_bounds(ckpt.config, steps, epochs)
     method = methods.build(config)
     method.restore(out)
@@ -172,20 +194,35 @@ def _truncate_metrics(path: Path, state: Progress) -> None:
         tmp.write_text("".join(line + "\n" for line in kept))
 
 
-def _loop(out: Path, config: TrainConfig, selection: Selection, data: SequenceDataset | Mixture, policy: BCRNNGMM,
-          optimizer: torch.optim.Optimizer, state: Progress, started: float, progress: bool) -> dict:
+def _loop(
+    out: Path,
+    config: TrainConfig,
+    selection: Selection,
+    data: SequenceDataset | Mixture,
+    policy: BCRNNGMM,
+    optimizer: torch.optim.Optimizer,
+    state: Progress,
+    started: float,
+    progress: bool,
+) -> dict:
     device = torch.device(config.run.device)
     rng = np.random.default_rng()
     max_steps = config.run.steps or float("inf")  # 0: unbounded
     max_epochs = config.run.epochs or float("inf")
-    bar = tqdm(total=_estimated_steps(config, data.batches_per_epoch), initial=state.step, unit="step",
-               desc=f"train {config.selection}", disable=not progress)
+    bar = tqdm(
+        total=_estimated_steps(config, data.batches_per_epoch),
+        initial=state.step,
+        unit="step",
+        desc=f"train {config.selection}",
+        disable=not progress,
+    )
     metrics_path = out / run_dir.METRICS_FILE
     first_step = state.step
 
     def save(name: str) -> None:
-        checkpoint.save(out / run_dir.CHECKPOINT_DIR / name, policy, optimizer, config, data.normalizer,
-                        state.to_dict())
+        checkpoint.save(
+            out / run_dir.CHECKPOINT_DIR / name, policy, optimizer, config, data.normalizer, state.to_dict()
+        )
 
     while state.step < max_steps and (state.epoch < max_epochs or state.epoch_batches):
         if not state.epoch_batches:  # a new epoch
@@ -212,8 +249,9 @@ def _loop(out: Path, config: TrainConfig, selection: Selection, data: SequenceDa
             optimizer.step()
             state.epoch_losses.append(loss.item())
             if not np.isfinite(state.epoch_losses[-1]):
-                raise ZsbrError(f"training diverged at step {state.step + 1}: loss {state.epoch_losses[-1]} "
-                                "(lower optim.lr?)")
+                raise ZsbrError(
+                    f"training diverged at step {state.step + 1}: loss {state.epoch_losses[-1]} (lower optim.lr?)"
+                )
             state.step += 1
             state.epoch_batches += 1
             state.samples += len(batch.actions)
@@ -239,8 +277,9 @@ def _loop(out: Path, config: TrainConfig, selection: Selection, data: SequenceDa
     return _write_summary(out, config, selection, state, state.step - first_step, time.perf_counter() - started)
 
 
-def _write_summary(out: Path, config: TrainConfig, selection: Selection, state: Progress, steps_done: int,
-                   seconds: float) -> dict:
+def _write_summary(
+    out: Path, config: TrainConfig, selection: Selection, state: Progress, steps_done: int, seconds: float
+) -> dict:
     metrics = [json.loads(line) for line in (out / run_dir.METRICS_FILE).read_text().splitlines()]
     summary = {
         "dataset": config.dataset,

@@ -30,8 +30,9 @@ def _mlp(width: int, dims: tuple[int, ...]) -> nn.Sequential:
 
 
 class StateActionVAE(nn.Module):
-    def __init__(self, widths: tuple[int, ...], latent_dim: int, encoder_dims: tuple[int, ...],
-                 decoder_dims: tuple[int, ...]):
+    def __init__(
+        self, widths: tuple[int, ...], latent_dim: int, encoder_dims: tuple[int, ...], decoder_dims: tuple[int, ...]
+    ):
         super().__init__()
         self.widths = tuple(widths)  # each modality's width: the obs keys in order, then the action
         self.encoder = _mlp(sum(widths), encoder_dims)
@@ -59,13 +60,14 @@ class StateActionVAE(nn.Module):
         out = []
         for i in range(0, len(pairs), EMBED_ROWS):
             rows = torch.from_numpy(np.ascontiguousarray(pairs[i : i + EMBED_ROWS], dtype=np.float32))
-            out.append(torch.cat([self.encode(rows)[0], rows[:, -self.widths[-1]:]], dim=1).numpy())
+            out.append(torch.cat([self.encode(rows)[0], rows[:, -self.widths[-1] :]], dim=1).numpy())
         self.train(was_training)
         return np.concatenate(out) if out else np.zeros((0, self.mean.out_features + self.widths[-1]), np.float32)
 
 
-def train_vae(pairs: np.ndarray, widths: tuple[int, ...], config: BehaviorRetrievalConfig, seed: int,
-              progress: bool = True) -> tuple[StateActionVAE, list[float]]:
+def train_vae(
+    pairs: np.ndarray, widths: tuple[int, ...], config: BehaviorRetrievalConfig, seed: int, progress: bool = True
+) -> tuple[StateActionVAE, list[float]]:
     """Adam on shuffled passes over `pairs` (N, sum(widths)), a batch's leftover rows dropped as the
     authors' DataLoader(drop_last=True) does; seeded by `seed` alone, without touching torch's
     global random state. Returns the VAE (in eval mode) and the loss of every step."""

@@ -17,10 +17,14 @@ INFO_PATH = "meta/info.json"
 VERSIONS = {"v2.0": 2, "v2.1": 2, "v3.0": 3}
 DEFAULT_CHUNKS_SIZE = 1000
 DEFAULT_PATHS = {  # LeRobot's templates, for an info.json without data_path / video_path
-    2: ("data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-        "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"),
-    3: ("data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-        "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"),
+    2: (
+        "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+    ),
+    3: (
+        "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+    ),
 }
 
 
@@ -95,8 +99,11 @@ def read_episodes(root: Path, info: dict, version: int) -> list[EpisodeMeta]:
     data_path = data_path or DEFAULT_PATHS[version][0]
     video_path = video_path or DEFAULT_PATHS[version][1]
     video_keys = [k for k, f in info["features"].items() if f.get("dtype") == "video"]
-    episodes = _episodes_v2(root, info, data_path, video_path, video_keys) if version == 2 else \
-        _episodes_v3(root, data_path, video_path, video_keys)
+    episodes = (
+        _episodes_v2(root, info, data_path, video_path, video_keys)
+        if version == 2
+        else _episodes_v3(root, data_path, video_path, video_keys)
+    )
     return sorted(episodes, key=lambda e: e.index)
 
 
@@ -143,4 +150,3 @@ def flat_names(names) -> list[str] | None:
     if isinstance(names, (list, tuple)):
         return [n for item in names for n in (flat_names(item) or [])]
     return [str(names)]
-

@@ -16,7 +16,15 @@ from PIL import Image
 from zsbr.errors import ZsbrError
 from zsbr.frames import FrameSelection
 from zsbr.ingest.episode import Episode, FrameBlock
-from zsbr.ingest.lerobot.metadata import INFO_PATH, EpisodeMeta, flat_names, read_episodes, read_info, read_parquet, read_tasks
+from zsbr.ingest.lerobot.metadata import (
+    INFO_PATH,
+    EpisodeMeta,
+    flat_names,
+    read_episodes,
+    read_info,
+    read_parquet,
+    read_tasks,
+)
 from zsbr.ingest.lerobot.video import Video
 from zsbr.ingest.png import encode_png_stack
 from zsbr.ingest.rlds import _image_format
@@ -67,13 +75,22 @@ def _matrix(column: pa.ChunkedArray) -> np.ndarray:
     return array.to_numpy(zero_copy_only=False).reshape(n, 1)
 
 
+LAST_FRAME = FrameSelection("last")
+
+
 class LeRobotSource:
     """A LeRobot dataset directory (the one holding meta/info.json)."""
 
     format = "lerobot"
 
-    def __init__(self, path: Path, frames: FrameSelection = FrameSelection("last"), camera: str = "",
-                 skip_missing_videos: bool = False, png_level: int = 0):
+    def __init__(
+        self,
+        path: Path,
+        frames: FrameSelection = LAST_FRAME,
+        camera: str = "",
+        skip_missing_videos: bool = False,
+        png_level: int = 0,
+    ):
         self.root = Path(path)
         self.info, self.version = read_info(self.root)
         self.rule = frames
@@ -85,13 +102,15 @@ class LeRobotSource:
         self.tasks = read_tasks(self.root, self.version)
         self.episodes = read_episodes(self.root, self.info, self.version)
         self.splits = self._splits()
-        self.env_meta = json.dumps({
-            "format": "lerobot",
-            "codebase_version": self.info["codebase_version"],
-            "robot_type": self.info.get("robot_type"),
-            "fps": self.info.get("fps"),
-            "names": {column: flat_names(features[key].get("names")) for key, column in self.step_columns.items()},
-        })
+        self.env_meta = json.dumps(
+            {
+                "format": "lerobot",
+                "codebase_version": self.info["codebase_version"],
+                "robot_type": self.info.get("robot_type"),
+                "fps": self.info.get("fps"),
+                "names": {column: flat_names(features[key].get("names")) for key, column in self.step_columns.items()},
+            }
+        )
         self.without_frames = self._missing_videos(skip_missing_videos)
         self._data_file: Path | None = None
         self._table: pa.Table | None = None
@@ -99,8 +118,10 @@ class LeRobotSource:
         self._videos: dict[str, Video] = {}
 
     def __repr__(self) -> str:
-        return (f"LeRobotSource({str(self.root)!r}, {self.info['codebase_version']}, {len(self)} episodes, "
-                f"cameras={list(self.cameras)}, frames={self.rule})")
+        return (
+            f"LeRobotSource({str(self.root)!r}, {self.info['codebase_version']}, {len(self)} episodes, "
+            f"cameras={list(self.cameras)}, frames={self.rule})"
+        )
 
     def __len__(self) -> int:
         return len(self.episodes)
@@ -247,7 +268,7 @@ class LeRobotSource:
             raise ZsbrError(f"{meta.data_file}: episode {meta.index}: {key}: not a readable image ({exc})") from exc
         if len(formats) != 1 or len(sizes) != 1:
             raise ZsbrError(f"{meta.data_file}: episode {meta.index}: {key} mixes image formats or sizes")
-        (width, height), = sizes
+        ((width, height),) = sizes
         return FrameBlock(camera_name(key), steps, images, formats.pop(), height, width)
 
     def _decoded_frames(self, meta: EpisodeMeta, key: str, table: pa.Table, steps: np.ndarray) -> FrameBlock:

@@ -76,5 +76,3 @@ class Video:
                 return frame
             self._skipped += 1
         return None
-
-

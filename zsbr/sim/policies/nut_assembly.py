@@ -57,9 +57,23 @@ def make_policy(env, intent_success: bool, rng: np.random.Generator, noise: floa
         Phase("grasp", lambda: Waypoint(handle(), grasp_yaw(), CLOSED), pos_tol=np.inf, yaw_tol=np.inf, min_steps=12),
         Phase("lift", policy.straight_up(CARRY_Z, CLOSED), pos_tol=0.01, yaw_tol=np.inf),
         Phase("transport", over_peg, pos_tol=0.004, yaw_tol=0.03, max_steps=150),
-        Phase("align", lambda: over_peg(ALIGN_NUT_Z), pos_tol=0.003, yaw_tol=0.03, min_steps=5, max_steps=60, speed=2 * LOWER_SPEED),
+        Phase(
+            "align",
+            lambda: over_peg(ALIGN_NUT_Z),
+            pos_tol=0.003,
+            yaw_tol=0.03,
+            min_steps=5,
+            max_steps=60,
+            speed=2 * LOWER_SPEED,
+        ),
         Phase("lower", lambda: over_peg(RELEASE_NUT_Z), pos_tol=0.004, yaw_tol=0.03, max_steps=80, speed=LOWER_SPEED),
-        Phase("release", lambda: Waypoint(policy.eef_pos(), policy.eef_yaw(), OPEN), pos_tol=np.inf, yaw_tol=np.inf, min_steps=10),
+        Phase(
+            "release",
+            lambda: Waypoint(policy.eef_pos(), policy.eef_yaw(), OPEN),
+            pos_tol=np.inf,
+            yaw_tol=np.inf,
+            min_steps=10,
+        ),
         *policy.retreat(CARRY_Z),
     ]
     return policy
