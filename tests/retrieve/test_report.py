@@ -85,6 +85,18 @@ def parse(page: str) -> Element:
     return builder.root
 
 
+def screenshot(chromium: str, page, shot, size: tuple[int, int]) -> np.ndarray:
+    """The page as headless Chromium draws it, as RGB pixels."""
+    result = subprocess.run(
+        [chromium, *CHROMIUM_FLAGS, f"--screenshot={shot}", f"--window-size={size[0]},{size[1]}", page.as_uri()],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    return np.asarray(Image.open(shot).convert("RGB"))
+
+
 @pytest.mark.browser
 def test_report_shows_the_written_decisions_and_renders_in_chromium(cached_warehouse, tiny_models, tmp_path, capsys):
     chromium = shutil.which("chromium")
@@ -127,15 +139,7 @@ def test_report_shows_the_written_decisions_and_renders_in_chromium(cached_wareh
         assert source.startswith("data:image/png;base64,"), source[:40]
         Image.open(io.BytesIO(base64.b64decode(source.split(",", 1)[1]))).verify()
 
-    shot = tmp_path / "shot.png"
-    result = subprocess.run(
-        [chromium, *CHROMIUM_FLAGS, f"--screenshot={shot}", "--window-size=1200,2400", out.as_uri()],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert result.returncode == 0, result.stderr[-2000:]
-    pixels = np.asarray(Image.open(shot).convert("RGB"))
+    pixels = screenshot(chromium, out, tmp_path / "shot.png", (1200, 2400))
     assert pixels.shape[:2] == (2400, 1200)
     # The page drew something: text, the histogram's bars and the gallery's noisy frames.
     assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 1000

@@ -6,13 +6,12 @@ from __future__ import annotations
 import base64
 import io
 import shutil
-import subprocess
 
 import numpy as np
 import pytest
 from PIL import Image
 
-from tests.retrieve.test_report import CHROMIUM_FLAGS, parse
+from tests.retrieve.test_report import parse, screenshot
 from zsbr.cli import main
 from zsbr.storage import db
 
@@ -45,15 +44,8 @@ def test_a_search_renders_as_a_gallery_with_its_boxes(cached_warehouse, tmp_path
             assert yellow > 20  # outlined in yellow
             drawn += 1
     assert drawn  # (the tiny random detector's boxes are often degenerate at the frame's edge)
-    shot = tmp_path / "shot.png"
-    result = subprocess.run(
-        [chromium, *CHROMIUM_FLAGS, f"--screenshot={shot}", "--window-size=1200,1600", out.as_uri()],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert len(np.unique(np.asarray(Image.open(shot).convert("RGB")).reshape(-1, 3), axis=0)) > 500
+    pixels = screenshot(chromium, out, tmp_path / "shot.png", (1200, 1600))
+    assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 500
 
 
 def test_report_takes_a_retrieval_or_a_search(cached_warehouse, tmp_path, capsys):

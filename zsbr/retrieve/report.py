@@ -145,6 +145,16 @@ def _card(row: dict) -> str:
     )
 
 
+def page(title: str, body: str) -> str:
+    """A self-contained HTML page: the title as its heading, then `body`."""
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title><style>{STYLE}</style></head>
+<body>
+<h1>{html.escape(title)}</h1>
+{body}</body></html>
+"""
+
+
 def html_table(rows: list[tuple[str, object]]) -> str:
     def show(value) -> str:
         if isinstance(value, float):
@@ -227,12 +237,9 @@ def render_report(con, task_name: str, dataset: str, gallery: int = 6) -> str:
             )
         ]
     )
-    title = f"zsbr retrieval: {task_name} on {dataset}"
-    return f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title><style>{STYLE}</style></head>
-<body>
-<h1>{html.escape(title)}</h1>
-{"".join(banners)}
+    return page(
+        f"zsbr retrieval: {task_name} on {dataset}",
+        f"""{"".join(banners)}
 <h2>Task</h2>
 {prompts}
 <h2>Margin = sim(success) &minus; sim(failure), by ground truth</h2>
@@ -243,8 +250,8 @@ def render_report(con, task_name: str, dataset: str, gallery: int = 6) -> str:
 <div class="gallery">{highest}</div>
 <h2>Lowest margins</h2>
 <div class="gallery">{lowest}</div>
-</body></html>
-"""
+""",
+    )
 
 
 def write_report(con, task_name: str, dataset: str, out, gallery: int = 6) -> Path:

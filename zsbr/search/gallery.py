@@ -8,7 +8,7 @@ import html
 from pathlib import Path
 
 from zsbr.errors import ZsbrError
-from zsbr.retrieve.report import STYLE, frame_with_box, html_table, png_data_uri
+from zsbr.retrieve.report import frame_with_box, html_table, page, png_data_uri
 from zsbr.search.search import TINY_WARNING
 from zsbr.storage.atomic import atomic_output
 
@@ -63,17 +63,14 @@ def render_search(con, search_id: str) -> str:
             )
         ]
     )
-    title = f"zsbr search: {search['query']} in {search['dataset']}"
-    return f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title><style>{STYLE}</style></head>
-<body>
-<h1>{html.escape(title)}</h1>
-{banner}
+    return page(
+        f"zsbr search: {search['query']} in {search['dataset']}",
+        f"""{banner}
 {facts}
 <h2>{len(hits)} hit(s), best first</h2>
 <div class="gallery">{"".join(_card(hit) for hit in hits)}</div>
-</body></html>
-"""
+""",
+    )
 
 
 def write_search_page(con, search_id: str, out) -> Path:
