@@ -68,3 +68,20 @@ def test_write_changes_other_tables_and_allow_cache_loss_really_drops(cached, ca
     # A DROP of a view through --write is repaired by the next write: views follow sql/.
     assert main(["sql", "DROP VIEW task_retrieval_metrics", "--write", *root]) == 0
     assert main(["sql", "SELECT count(*) FROM task_retrieval_metrics", *root]) == 0
+
+
+def test_output_cut_short_by_its_reader_ends_quietly(warehouse):
+    """`zsbr sql ... | head -1`: the reader leaves, zsbr stops with the shell's SIGPIPE status, no traceback."""
+    import subprocess
+
+    from tests.processes import zsbr_command
+
+    command = zsbr_command(
+        "sql", "SELECT range AS n FROM range(200000)", "--format", "csv", "--warehouse", str(warehouse.root)
+    )
+    reader = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    reader.stdout.readline()
+    reader.stdout.close()  # as head does after its line
+    err = reader.stderr.read().decode()
+    assert reader.wait(timeout=120) == 141, err
+    assert "Traceback" not in err and "internal error" not in err

@@ -10,6 +10,7 @@ The library's warnings (zsbr.log) are shown on stderr while it runs.
 from __future__ import annotations
 
 import functools
+import os
 import sys
 import traceback
 
@@ -32,6 +33,10 @@ def entry_point(prog: str):
             except KeyboardInterrupt:
                 print(f"{prog}: interrupted; the warehouse is unchanged by the unfinished step", file=sys.stderr)
                 return 130
+            except BrokenPipeError:
+                # whoever read the output stopped (`zsbr sql ... | head`): nothing is wrong, nothing more to say
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit's flush
+                return 141  # 128 + SIGPIPE, what a shell reports for a writer its reader left
             except Exception as exc:
                 fault = _fault(exc)
                 if fault:
