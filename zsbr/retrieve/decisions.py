@@ -12,7 +12,13 @@ import pyarrow as pa
 
 from zsbr.errors import ZsbrError
 
-TINY_WARNING = "retrieved with TINY RANDOM-WEIGHT models: the selection is meaningless"
+
+def tiny_warning(made: str, what: str) -> str:
+    """The warning output made with tiny random-weight test models carries (zsbr models tiny)."""
+    return f"{made} with TINY RANDOM-WEIGHT models: {what} meaningless"
+
+
+TINY_WARNING = tiny_warning("retrieved", "the selection is")
 
 _DECISIONS_SQL = """
 SELECT r.*,

@@ -24,6 +24,7 @@ import pyarrow as pa
 
 from zsbr.errors import ZsbrError
 from zsbr.flags import option
+from zsbr.retrieve.decisions import tiny_warning
 from zsbr.search import queries
 from zsbr.search.best import Best
 from zsbr.search.engine import EXACT_ROWS, UNITS, KindSearch, Scope
@@ -39,7 +40,7 @@ MODE_KINDS = {
     "detect": (("box", "detector"),),
     "like": (("frame", "clip"),),
 }
-TINY_WARNING = "searched with TINY RANDOM-WEIGHT models: the hits are meaningless"
+TINY_WARNING = tiny_warning("searched", "the hits are")
 
 
 @dataclass(frozen=True)
