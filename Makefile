@@ -50,6 +50,7 @@ ingest: install
 # `make embed ENGINE=ray`: every run on a Ray Data actor pool (jobs/embed.toml can say so per run)
 embed: install
 	$(PY) jobs/embed.py --config jobs/embed.toml $(if $(ENGINE),--engine $(ENGINE))
+	$(ZSBR) index  # the search indexes brought up to what was embedded (only above 262,144 vectors)
 
 models-tiny: install
 	$(ZSBR) models tiny --out .models/tiny

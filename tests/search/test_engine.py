@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tests.search import synthetic
-from zsbr.search.indexes import update_index
+from zsbr.search.indexes import index_dir, update_index
 from zsbr.search.search import SearchRequest, search_in
 from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
@@ -108,3 +108,19 @@ def test_an_index_never_answers_for_another_model(built):
     with db.read(warehouse) as con:
         table, method = search_in(con, SearchRequest("q", "d"), other, q, exact_rows=0)
     assert table.num_rows == 0 and "index" not in method
+
+
+def test_a_damaged_index_file_is_searched_around_and_rebuilt(tmp_path, caplog):
+    warehouse = Warehouse(tmp_path / "w")
+    written = synthetic.write(warehouse, episodes=60, steps=10, dim=32, boxes=4)
+    update = update_index(warehouse, "frame_embeds", synthetic.CLIP, min_vectors=0)
+    path = index_dir(warehouse.root) / update.file
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # truncated
+    q = synthetic.query(9, written.dim)
+    got, method = hits(warehouse, SearchRequest("q", "d", top=5), q, exact_rows=0)
+    assert "frame: exact 600" in method and "zsbr index --rebuild" in caplog.text
+    assert [(h["episode_id"], h["step_index"]) for h in got] == [
+        (e, s) for e, s, _ in reference(written, q, "text")[:5]
+    ]
+    assert update_index(warehouse, "frame_embeds", synthetic.CLIP, min_vectors=0, rebuild=True).action == "built"
+    assert "frame: index 600" in hits(warehouse, SearchRequest("q", "d", top=5), q, exact_rows=0)[1]

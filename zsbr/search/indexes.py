@@ -18,6 +18,7 @@ vector file is not the one the row names (a rebuilt cache) is never used.
 
 from __future__ import annotations
 
+import logging
 import re
 import time
 from dataclasses import dataclass
@@ -27,13 +28,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from zsbr.errors import ZsbrError
 from zsbr.search import ann
 from zsbr.search.kinds import KIND_OF_TABLE
 from zsbr.storage import db, vectors
 from zsbr.storage.atomic import TMP_MARK, atomic_output, remove_dead_temporaries
 from zsbr.storage.warehouse import Warehouse
 
+log = logging.getLogger(__name__)
 INDEX_DIR = "indexes"
 # Below this many vectors no index is built: an exact scan answers as fast (bench/search.py).
 MIN_VECTORS = 262_144
@@ -98,14 +99,21 @@ def current_row(con, table: str, model_key: str) -> IndexRow | None:
 
 
 def open_index(con, table: str, model_key: str) -> Snapshot | None:
-    """The current index of (table, model_key) memory-mapped, or None where there is none."""
+    """The current index of (table, model_key) memory-mapped, or None where there is none (or it is
+    damaged: the search is then exact, and says why on stderr)."""
     row = current_row(con, table, model_key)
     if row is None:
         return None
     path = index_dir(vectors.root_of(con)) / row.file
-    if not path.is_file():
-        raise ZsbrError(f"index file {path} is missing: rebuild it with `zsbr index --rebuild`")
-    return Snapshot(ann.load(path, mapped=True), row.count_vectors, row.count_indexed, row.nprobe)
+    try:
+        index = ann.load(path, mapped=True)
+    except RuntimeError as exc:  # faiss: a missing, truncated or overwritten file
+        log.warning(
+            f"index file {path} cannot be read ({str(exc).splitlines()[0]}): searching exactly; "
+            "`zsbr index --rebuild` rebuilds it"
+        )
+        return None
+    return Snapshot(index, row.count_vectors, row.count_indexed, row.nprobe)
 
 
 def _rows(con, table: str, model_key: str, low: int, high: int) -> dict[str, np.ndarray]:
