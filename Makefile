@@ -9,7 +9,7 @@ INSTALLED := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export TF_CPP_MIN_LOG_LEVEL ?= 2
 
-.PHONY: install system-deps lint test test-fast demo ingest embed models-tiny bench bench-ingest bench-embed bench-retrieve bench-train bench-concurrency bench-scale paper
+.PHONY: install system-deps lint test test-fast demo ingest embed models-tiny bench bench-ingest bench-embed bench-retrieve bench-search bench-train bench-concurrency bench-scale paper
 
 install: $(INSTALLED)
 
@@ -61,7 +61,7 @@ models-tiny: install
 # (several: BASELINE="9b09bd4 HEAD~3"; BASELINE_ROUNDS=2 alternates the order; bench/README.md).
 BENCH_BASELINE = $(foreach rev,$(BASELINE),--baseline $(rev))$(if $(BASELINE_ROUNDS), --baseline-rounds $(BASELINE_ROUNDS))
 
-bench: bench-ingest bench-embed bench-retrieve bench-train bench-concurrency bench-scale
+bench: bench-ingest bench-embed bench-retrieve bench-search bench-train bench-concurrency bench-scale
 
 bench-ingest: install
 	$(PY) bench/ingest.py $(BENCH_BASELINE)
@@ -71,6 +71,10 @@ bench-embed: install
 
 bench-retrieve: install
 	$(PY) bench/retrieve.py $(BENCH_BASELINE)
+
+# 10^6 vectors by default (10^7: BENCH_SEARCH_SIZES=1000000,10000000, a 10 GB file, ~30 min)
+bench-search: install
+	$(PY) bench/search.py --sizes $(or $(BENCH_SEARCH_SIZES),1000000) $(BENCH_BASELINE)
 
 bench-train: install
 	$(PY) bench/train.py --threads 1 $(BENCH_BASELINE)

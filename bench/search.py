@@ -18,7 +18,9 @@ For each size, in one run:
            a fresh process that maps the index and the vectors;
   exact    the brute-force top-10 over the same file, one query at a time: p50 latency and memory.
 
-    .venv/bin/python bench/search.py [--sizes 1000000,10000000] [--queries 200] [--dir /work/tmp/bench-search]
+    .venv/bin/python bench/search.py [--sizes 1000000,10000000] [--queries 200] [--dir DIR] [--baseline REV]
+
+(10^7 writes a 10 GB vector file under --dir and takes about half an hour on 2 cores.)
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.baseline import add_baseline_argument, compare  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
 from zsbr.search import ann  # noqa: E402
 from zsbr.search.engine import RERANK  # noqa: E402
@@ -220,6 +223,32 @@ def _table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def figures(sizes: list[int]) -> list:
+    """The figures --baseline compares (bench/baseline.py): at each size, the plan's own nprobe."""
+
+    def at(n, get):
+        def value(result):
+            found = [r for r in result["results"] if r["vectors"] == n]
+            if not found:
+                return None
+            plan = next(v for k, v in found[0].items() if k.startswith("nprobe_"))  # the first: the plan's
+            return get(found[0], plan)
+
+        return value
+
+    return [
+        row
+        for n in sizes
+        for row in (
+            (f"{n:,}: recall@10", at(n, lambda r, s: s["recall_at_10"]), "{:.3f}"),
+            (f"{n:,}: p95 (ms)", at(n, lambda r, s: s["p95_ms"]), "{:.1f}"),
+            (f"{n:,}: build (s)", at(n, lambda r, s: r["build_s"]), "{:.0f}"),
+            (f"{n:,}: index on disk (MB)", at(n, lambda r, s: r["index_bytes"] / 2**20), "{:.0f}"),
+            (f"{n:,}: exact p50 (ms)", at(n, lambda r, s: r["exact"]["p50_ms"]), "{:.0f}"),
+        )
+    ]
+
+
 @entry_point("bench/search.py")
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -235,7 +264,17 @@ def main() -> int:
         parser.add_argument(name, help=argparse.SUPPRESS)
     parser.add_argument("--count", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--nprobe", type=int, help=argparse.SUPPRESS)
+    add_baseline_argument(parser)
     args = parser.parse_args()
+    if args.baseline:
+        return compare(
+            __file__,
+            sys.argv[1:],
+            args.baseline,
+            figures([int(n) for n in args.sizes.split(",")]),
+            rounds=args.baseline_rounds,
+            output="bench/out/search.json",
+        )
     if args.phase == "search":
         print(json.dumps(search_phase(args)))
         return 0
