@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import sys
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +15,8 @@ from zsbr.export.robomimic import export_robomimic
 from zsbr.retrieve.decisions import TINY_WARNING
 from zsbr.retrieve.tasks import LIVE_TASK_NOTE
 from zsbr.storage.warehouse import Warehouse
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -53,9 +55,9 @@ def run_export(warehouse: Warehouse, config: ExportConfig) -> ExportSummary:
         path = Path(config.out).resolve()
         details = write_parquet(export, path)
     if export.is_tiny_random:
-        print(f"WARNING: {TINY_WARNING}", file=sys.stderr, flush=True)
+        log.warning(f"WARNING: {TINY_WARNING}")
     if not export.task_recorded:
-        print(f"WARNING: {LIVE_TASK_NOTE}", file=sys.stderr, flush=True)
+        log.warning(f"WARNING: {LIVE_TASK_NOTE}")
     header = export.provenance()
     return ExportSummary(
         config.task,

@@ -8,7 +8,7 @@ from it without resolving again).
 
 from __future__ import annotations
 
-import sys
+import logging
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -16,6 +16,8 @@ from zsbr.errors import ZsbrError
 from zsbr.models.families import FAMILIES
 from zsbr.models.loading import DTYPES, ModelFiles, model_type, resolve
 from zsbr.models.tiny import write_tiny_models
+
+log = logging.getLogger(__name__)
 
 DEFAULT_DETECTOR = "google/owlvit-base-patch32"  # the paper's models
 DEFAULT_CLIP = "openai/clip-vit-base-patch32"
@@ -60,8 +62,8 @@ def resolve_model(model: str | ModelRef, kind: str) -> ModelRef:
 def offline_fallback(config, fallback: str | Path | None = TINY_MODELS_DIR):
     """`config` (a config dataclass with `detector` and `clip` fields) with the tiny random model
     of its family (under `fallback`, written when missing) in place of each hub name that cannot
-    be loaded here (no hub, not in the cache), said loudly on stderr: every score made with it is
-    meaningless. A directory, or no `fallback`, is never replaced: its error is raised."""
+    be loaded here (no hub, not in the cache), said loudly (a warning, zsbr.log): every score made
+    with it is meaningless. A directory, or no `fallback`, is never replaced: its error is raised."""
     detector = _resolve_or_fallback(config.detector, "detector", fallback)
     clip = _resolve_or_fallback(config.clip, "clip", fallback)
     return replace(config, detector=detector.name_or_path, clip=clip.name_or_path)
@@ -81,7 +83,7 @@ def _resolve_or_fallback(name_or_path: str, kind: str, fallback: str | Path | No
             write_tiny_models(fallback)
         if name_or_path not in _FALLEN_BACK:  # said once per process
             _FALLEN_BACK.add(name_or_path)
-            print(f"zsbr: {exc}\nzsbr: FALLING BACK to tiny random {tiny}: scores will be meaningless", file=sys.stderr)
+            log.warning(f"zsbr: {exc}\nzsbr: FALLING BACK to tiny random {tiny}: scores will be meaningless")
         return resolve_model(str(tiny), kind)
 
 

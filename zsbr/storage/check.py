@@ -4,7 +4,7 @@
 - `damaged_partitions(partitions)`: the source partitions with a Parquet file whose frame is
   broken (the magic bytes at both ends, a footer that fits in the file: two small reads per
   file, once per process for each version of a file). The source views leave those partitions
-  out whole and `warn_left_out` says so on stderr, once per process and file, with the ingest
+  out whole and `warn_left_out` warns (zsbr.log), once per process and file, with the ingest
   that repairs it.
 - `check_warehouse(warehouse)`: every manifest; every Parquet file (footer, row counts against
   the manifest, every row group decoded unless `quick`); the database (it opens, each table
@@ -18,9 +18,9 @@ from __future__ import annotations
 import contextlib
 import fnmatch
 import json
+import logging
 import os
 import shlex
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +35,8 @@ from zsbr.storage.warehouse import (
     TABLE_FILES,
     Warehouse,
 )
+
+log = logging.getLogger(__name__)
 
 PARQUET_MAGIC = b"PAR1"
 # The options of `zsbr ingest` a manifest's config may hold, with their defaults (zsbr.ingest.IngestConfig).
@@ -131,7 +133,7 @@ def damaged_partitions(partitions: list[Path]) -> dict[Path, tuple[Path, str]]:
 
 
 def warn_left_out(warehouse: Warehouse, damaged: dict[Path, tuple[Path, str]]) -> None:
-    """On stderr, once per process and damaged file: what the views leave out and how to repair it."""
+    """A warning, once per process and damaged file: what the views leave out and how to repair it."""
     for partition, (path, problem) in sorted(damaged.items()):
         if (path, problem) in _warned:
             continue
@@ -139,12 +141,10 @@ def warn_left_out(warehouse: Warehouse, damaged: dict[Path, tuple[Path, str]]) -
         manifest = read_manifest(partition)
         episodes = manifest.get("counts", {}).get("episodes") if isinstance(manifest, dict) else None
         size = f", {episodes} episodes" if isinstance(episodes, int) else ""
-        print(
+        log.warning(
             f"zsbr: warning: {path} is damaged ({problem}): queries leave out source {partition.name} "
             f"(dataset {partition.parent.name}{size}) and answer without it; "
-            f"repair it by re-ingesting: {reingest_command(warehouse, partition)}",
-            file=sys.stderr,
-            flush=True,
+            f"repair it by re-ingesting: {reingest_command(warehouse, partition)}"
         )
 
 

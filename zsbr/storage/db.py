@@ -20,10 +20,10 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import os
 import random
 import re
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -42,6 +42,8 @@ from zsbr.storage.warehouse import (
     lock_timeout_s,
     table_files,
 )
+
+log = logging.getLogger(__name__)
 
 SQL_DIR = resources.sql_dir()
 # The files of sql/ in load order, each after the objects it reads; the layers run sources ->
@@ -179,7 +181,7 @@ def _open(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
             )
         if not announced and waited > NOTICE_AFTER_S:
             mode = "read" if read_only else "write"
-            print(f"zsbr: waiting to {mode} {path} ({holder}), up to {timeout:.0f} s", file=sys.stderr, flush=True)
+            log.warning(f"zsbr: waiting to {mode} {path} ({holder}), up to {timeout:.0f} s")
             announced = True
         time.sleep(delay * (0.5 + random.random()))  # jitter: two waiters do not retry in step
         delay = min(delay * 2, 0.2)
@@ -259,7 +261,7 @@ def _migrate(con, warehouse: Warehouse, version: int) -> None:
             migrations.MIGRATIONS[version](con, warehouse)
             version += 1
             _set_meta(con, format_version=str(version))
-        print(f"zsbr: migrated warehouse {warehouse.root} to format {version}", file=sys.stderr)
+        log.warning(f"zsbr: migrated warehouse {warehouse.root} to format {version}")
 
 
 def views_fingerprint(warehouse: Warehouse) -> str:
@@ -329,8 +331,8 @@ def sources(warehouse: Warehouse) -> duckdb.DuckDBPyConnection:
 def _source_view_sql(warehouse: Warehouse, table: str) -> str:
     """src_<table>: the committed Parquet files of every source, or an empty typed relation.
 
-    A partition with a damaged file is left out whole (its other tables too), with a warning on
-    stderr naming the file and the ingest that repairs it: the other sources still answer.
+    A partition with a damaged file is left out whole (its other tables too), with a warning
+    (zsbr.log) naming the file and the ingest that repairs it: the other sources still answer.
     """
     partitions = warehouse.source_dirs()
     damaged = check.damaged_partitions(partitions)

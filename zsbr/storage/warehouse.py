@@ -19,11 +19,11 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import re
 import shutil
 import socket
-import sys
 import time
 import uuid
 from pathlib import Path
@@ -32,6 +32,8 @@ from filelock import FileLock, Timeout
 
 from zsbr.errors import ZsbrError
 from zsbr.storage import faults
+
+log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 5  # of the warehouse as a whole (zsbr.storage.db checks it on every open and migrates)
 PARTITION_FORMAT_VERSION = 2  # of a source partition's files (_SOURCE.json records it); 2: tables in parts
@@ -267,14 +269,14 @@ def _restore_and_remove(directory: Path) -> None:
 
 
 def wait_for_lock(lock: FileLock, what: str, holder: str) -> None:
-    """Acquire `lock`, announcing the wait on stderr, up to the lock timeout; then a clean error."""
+    """Acquire `lock`, announcing the wait (a warning, zsbr.log), up to the lock timeout; then a clean error."""
     try:
         lock.acquire(timeout=NOTICE_AFTER_S)
         return
     except Timeout:
         pass
     timeout = lock_timeout_s()
-    print(f"zsbr: waiting for {what} ({holder}), up to {timeout:.0f} s", file=sys.stderr, flush=True)
+    log.warning(f"zsbr: waiting for {what} ({holder}), up to {timeout:.0f} s")
     try:
         lock.acquire(timeout=max(timeout - NOTICE_AFTER_S, 0))
     except Timeout:

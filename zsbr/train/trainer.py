@@ -15,7 +15,7 @@ that was never interrupted.
 from __future__ import annotations
 
 import json
-import sys
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +35,8 @@ from zsbr.train.policy import BCRNNGMM
 from zsbr.train.selection import Selection
 from zsbr.train.sequences import SequenceDataset
 from zsbr.train.steps import StepsReader
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -77,7 +79,7 @@ def _estimated_steps(config: TrainConfig, batches_per_epoch: int) -> int:
 def _select(warehouse: Warehouse, method) -> Selection:
     selection = method.select(warehouse)
     if selection.retrieval and selection.retrieval["is_tiny_random"]:
-        print(f"WARNING: {TINY_WARNING}", file=sys.stderr, flush=True)
+        log.warning(f"WARNING: {TINY_WARNING}")
     return selection
 
 
