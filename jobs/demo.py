@@ -27,7 +27,7 @@ from zsbr.storage.warehouse import Warehouse
 ROOT = Path(__file__).resolve().parent.parent
 DEMO = ROOT / "jobs" / "experiments" / "demo.toml"
 PRESET = "demo"
-TINY_WARNING = (
+TINY_MODELS_NOTE = (
     "NOTE: these scores come from TINY RANDOM-WEIGHT models (no model hub is reachable here): they\n"
     "      are meaningless and only show the pipeline working. With the hub (or local copies of\n"
     "      google/owlvit-base-patch32 and openai/clip-vit-base-patch32) the same commands use the real models."
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         tiny = con.execute(TINY_SQL, {"tasks": tasks}).fetchall()[0][0]
     print('query it: .venv/bin/zsbr sql "SELECT task, episode_id, margin, retrieved FROM retrievals"')
     if tiny:
-        print("\n" + TINY_WARNING)
+        print("\n" + TINY_MODELS_NOTE)
     return 0
 
 

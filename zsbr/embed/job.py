@@ -29,7 +29,7 @@ from zsbr.models import choose_dtype, dtype_note, load_clip, load_detector, regi
 from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
 
-TINY_WARNING = "WARNING: tiny random-weight models: every score made from this cache is meaningless"
+TINY_CACHE_WARNING = "WARNING: tiny random-weight models: every score made from this cache is meaningless"
 
 
 @dataclass
@@ -79,7 +79,7 @@ class EmbedSummary:
             *self.engine_lines,
         ]
         if self.is_tiny_random:
-            lines.append(TINY_WARNING)
+            lines.append(TINY_CACHE_WARNING)
         return "\n".join(lines)
 
 
