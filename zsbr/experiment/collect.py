@@ -22,12 +22,14 @@ from zsbr.experiment.plan import Cell, Plan, Run
 from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
 from zsbr.train import run_dir
+from zsbr.train.methods import METHODS
 
 METRICS_SQL = """
 SELECT count_labelled, count_correct_by_episode_task, detector_key, clip_key
 FROM task_retrieval_metrics WHERE task = $task AND dataset = $dataset
 """
 TINY_SQL = "SELECT model_key FROM models WHERE is_tiny_random AND model_key IN ($detector, $clip)"
+BASELINES = tuple(name for name, m in METHODS.items() if m.needs is None)  # all, success_only: no task needed
 RETRIEVED_SQL = "SELECT count(*) FROM retrievals WHERE task = $task AND dataset = $dataset AND retrieved"
 
 
@@ -324,13 +326,12 @@ def collect(warehouse: Warehouse, plan: Plan) -> Results:
 
 def comparisons(cells: list[CellResult]) -> list[Comparison]:
     """For each group, every row against All and Success Only, run by run (same dataset and training seed)."""
-    baselines = ("all", "success_only")
-    by_key = {(c.table, c.group, c.method if c.method in baselines else c.row): c for c in cells if c.success}
+    by_key = {(c.table, c.group, c.method if c.method in BASELINES else c.row): c for c in cells if c.success}
     found = []
     for c in cells:
-        if not c.success or c.method in baselines:
+        if not c.success or c.method in BASELINES:
             continue
-        for baseline in baselines:
+        for baseline in BASELINES:
             other = by_key.get((c.table, c.group, baseline))
             if other is None:
                 continue

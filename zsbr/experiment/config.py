@@ -16,7 +16,7 @@ from zsbr.errors import ZsbrError
 from zsbr.retrieve.tasks import CROPS
 from zsbr.sim.envs import SIM_TASKS
 from zsbr.storage.warehouse import check_identifier
-from zsbr.train.methods import NAMES
+from zsbr.train.methods import METHODS, NAMES
 
 COLUMNS = ("accuracy", "success")
 
@@ -109,6 +109,12 @@ class RowSpec:
     crop: str = "box"  # retrieved: box (the method) | whole (CLIP on the whole frame, the ablation)
     paper_accuracy: dict[str, float] = field(default_factory=dict)  # group -> the paper's figure
     paper_success: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def needs(self) -> str | None:
+        """What its method needs beyond the dataset (zsbr.train.methods): `task` (a retrieval the
+        experiment makes from `models` and `crop`), `task_data` (expert episodes), or nothing."""
+        return METHODS[self.method].needs
 
 
 @dataclass(frozen=True)
@@ -249,7 +255,7 @@ def _row(where: str, spec, models: dict, columns: tuple[str, ...]) -> RowSpec:
     check_identifier(row.name, "row name")
     if row.method not in NAMES:
         _fail(where, f"method {row.method!r}: expected one of {list(NAMES)}")
-    if row.method == "retrieved":
+    if row.needs == "task":
         if row.models not in models:
             _fail(where, f"models {row.models!r} is not a [models] pair (pairs: {sorted(models)})")
         if row.crop not in CROPS:

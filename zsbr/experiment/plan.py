@@ -32,7 +32,13 @@ class Cell:
 
     @property
     def retrieves(self) -> bool:
-        return self.row.method == "retrieved"
+        """Its method trains on a retrieval task, which the experiment makes."""
+        return self.row.needs == "task"
+
+    @property
+    def needs_expert(self) -> bool:
+        """Its method trains beside task data, the experiment's expert dataset of the group task."""
+        return self.row.needs == "task_data"
 
 
 @dataclass(frozen=True)
@@ -130,7 +136,7 @@ class Plan:
         }
 
     def experts(self) -> list[Instance]:
-        tasks = dict.fromkeys(c.group.task for c in self.cells if c.row.method == "behavior_retrieval" and c.trains)
+        tasks = dict.fromkeys(c.group.task for c in self.cells if c.needs_expert and c.trains)
         return [self.expert(t, s) for t in tasks for s in self.experiment.sizes.dataset_seeds]
 
     def retrievals(self) -> list[tuple[Cell, Instance]]:
@@ -149,7 +155,7 @@ class Plan:
             Run(
                 cell,
                 self.instance(cell.group.dataset, d),
-                self.expert(cell.group.task, d) if cell.row.method == "behavior_retrieval" else None,
+                self.expert(cell.group.task, d) if cell.needs_expert else None,
                 self.retrieval_task(cell) if cell.retrieves else None,
                 t,
                 self.runs_dir / cell.id / f"d{d}_t{t}",
