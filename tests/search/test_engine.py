@@ -73,15 +73,16 @@ def recall(got: list[dict], want: list) -> float:
 def test_the_index_finds_what_exact_search_finds_and_sees_vectors_committed_after_it(tmp_path):
     warehouse = Warehouse(tmp_path / "w")
     written = synthetic.write(warehouse, episodes=300, steps=20, dim=32, boxes=4)
-    for table in ("crops", "frame_embeds"):
-        assert update_index(warehouse, table, synthetic.CLIP, min_vectors=0).action == "built"
-    recalls = []
-    for seed in range(20):
-        q = synthetic.query(100 + seed, written.dim)
-        got, method = hits(warehouse, SearchRequest("q", "d", top=10), q, exact_rows=0)
-        assert method.count("index") == 2 and "exact 0 newer" in method
-        recalls.append(recall(got, reference(written, q, "text")[:10]))
-    assert np.mean(recalls) >= 0.95
+    for table, model in (("crops", synthetic.CLIP), ("frame_embeds", synthetic.CLIP), ("boxes", synthetic.DETECTOR)):
+        assert update_index(warehouse, table, model, min_vectors=0).action == "built"
+    for mode, indexes in (("text", 2), ("detect", 1)):  # boxes: [scale * class_embed, scale * shift] . [q, 1]
+        recalls = []
+        for seed in range(20):
+            q = synthetic.query(100 + seed, written.dim)
+            got, method = hits(warehouse, SearchRequest("q", "d", mode=mode, top=10), q, exact_rows=0)
+            assert method.count("index") == indexes and "exact 0 newer" in method
+            recalls.append(recall(got, reference(written, q, mode)[:10]))
+        assert np.mean(recalls) >= 0.95, mode
 
     # 40 episodes more, one of them the query's own direction: found through the exact tail
     q = synthetic.query(7, written.dim)

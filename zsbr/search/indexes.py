@@ -154,7 +154,7 @@ def update_index(
             vector_name = vectors.file_row(con, table, model_key)
             row = current_row(con, table, model_key)
             count = vector_file.count
-            if count < min_vectors:
+            if count < min_vectors and row is None:  # an index built once is kept current at any size
                 return IndexUpdate(table, model_key, "skipped", count, 0, time.perf_counter() - began, None)
             if row is not None and row.count_vectors == count and not rebuild:
                 return IndexUpdate(table, model_key, "current", count, 0, time.perf_counter() - began, row.file)
