@@ -54,3 +54,21 @@ def test_names_pick_fields_in_order_and_unknown_ones_are_errors():
     assert [a.dest for a in parser._actions[1:]] == ["mode", "top_k"]
     with pytest.raises(TypeError, match="no option field"):
         parser_of(names=("note",))
+
+
+@dataclass(frozen=True)
+class Cells:
+    only: tuple[str, ...] = option((), metavar="CELL", help="cells to run; repeatable")
+    cameras: tuple[str, ...] = option(("front", "top"), flag="--camera", help="a camera (default %(default)s)")
+    sizes: tuple[int, ...] = option((84,), help="image sizes")
+
+
+def test_a_tuple_field_is_a_repeatable_flag_whose_values_replace_its_default():
+    parser = argparse.ArgumentParser(prog="t")
+    add_flags(parser, Cells)
+    assert Cells(**config_fields(Cells, parser.parse_args([]))) == Cells()
+    args = parser.parse_args(["--only", "a/b", "--camera", "eye", "--only", "c", "--sizes", "32", "--sizes", "64"])
+    assert Cells(**config_fields(Cells, args)) == Cells(("a/b", "c"), ("eye",), (32, 64))
+    text = parser.format_help()
+    assert "[--only CELL]" in text and "[--camera CAMERA]" in text and "a camera (default front top)" in text
+    assert "--cameras" not in text

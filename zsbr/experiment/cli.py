@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+from zsbr.flags import add_flags
+
 
 def register(subparsers, common) -> None:
+    from zsbr.experiment.runner import ExperimentJob
+
     parser = subparsers.add_parser(
         "experiment",
         parents=[common],
@@ -11,41 +15,22 @@ def register(subparsers, common) -> None:
         description="Runs every cell of the experiment file at the preset's sizes; a rerun continues where "
         "it stopped. Results: REPORTS/<experiment>/<preset>/results.{md,html,json}.",
     )
-    parser.add_argument("file", help="experiment TOML, or a shipped one by name (paper: jobs/experiments/paper.toml)")
-    parser.add_argument("--preset", required=True, help="the sizes to run at (the file's [presets.NAME])")
-    parser.add_argument(
-        "--only",
-        action="append",
-        default=[],
-        metavar="CELL",
-        help="run only TABLE/GROUP/ROW (or a prefix: TABLE, TABLE/GROUP); repeatable",
-    )
-    parser.add_argument(
-        "--force",
-        action="append",
-        default=[],
-        metavar="CELL",
-        help="delete CELL's training runs and recompute them; repeatable",
-    )
-    parser.add_argument("--workers", type=int, default=1, help="training runs at once (each one process)")
+    add_flags(parser, ExperimentJob, ("path", "preset", "only", "force", "workers"))
     parser.add_argument("--list", action="store_true", help="print the cells and exit")
-    parser.add_argument("--data", default="data/experiments", help="where generated datasets go")
-    parser.add_argument("--runs", default="runs/experiments", help="where training runs go")
-    parser.add_argument("--reports", default="reports", help="where results go")
+    add_flags(parser, ExperimentJob, ("data", "runs", "reports"))
     parser.set_defaults(func=run)
 
 
 def run(args) -> int:
     from pathlib import Path
 
+    from zsbr.config import config_fields
     from zsbr.experiment.config import load
     from zsbr.experiment.plan import Plan
     from zsbr.experiment.runner import ExperimentJob, run_experiment
     from zsbr.storage.warehouse import Warehouse
 
-    job = ExperimentJob(
-        args.file, args.preset, tuple(args.only), tuple(args.force), args.workers, args.data, args.runs, args.reports
-    )
+    job = ExperimentJob(**config_fields(ExperimentJob, args))
     if args.list:
         plan = Plan(load(job.path, job.preset), Path(job.data), Path(job.runs), job.only)
         for cell in plan.cells:

@@ -21,6 +21,7 @@ from zsbr.errors import ZsbrError
 from zsbr.experiment import collect, results, stages
 from zsbr.experiment.config import load
 from zsbr.experiment.plan import Plan
+from zsbr.flags import option
 from zsbr.storage.warehouse import Warehouse
 
 _log = logging.getLogger(__name__)
@@ -28,14 +29,22 @@ _log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class ExperimentJob:
-    path: str
-    preset: str
-    only: tuple[str, ...] = ()  # cells (TABLE/GROUP/ROW, or a prefix of one) to run; empty: all
-    force: tuple[str, ...] = ()  # cells whose runs are deleted and recomputed
-    workers: int = 1  # training runs at once (and generation worker processes)
-    data: str = "data/experiments"
-    runs: str = "runs/experiments"
-    reports: str = "reports"
+    path: str = option(
+        help="experiment TOML, or a shipped one by name (paper: jobs/experiments/paper.toml)",
+        positional=True,
+        metavar="file",
+    )
+    preset: str = option(help="the sizes to run at (the file's [presets.NAME])")
+    only: tuple[str, ...] = option(  # empty: all
+        (), metavar="CELL", help="run only TABLE/GROUP/ROW (or a prefix: TABLE, TABLE/GROUP); repeatable"
+    )
+    force: tuple[str, ...] = option(
+        (), metavar="CELL", help="delete CELL's training runs and recompute them; repeatable"
+    )
+    workers: int = option(1, help="training runs at once (each one process)")  # and generation worker processes
+    data: str = option("data/experiments", help="where generated datasets go")
+    runs: str = option("runs/experiments", help="where training runs go")
+    reports: str = option("reports", help="where results go")
 
     def __post_init__(self):
         if self.workers < 1:
