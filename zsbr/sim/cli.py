@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from zsbr.config import config_fields, default_of
+from zsbr.config import config_fields
+from zsbr.flags import add_flags
 from zsbr.sim.demo import DEMO_EPISODES, generate_demo
 
 DEFAULT_EPISODES = 100  # per task, for a task or `mixed`
@@ -13,9 +14,6 @@ def register(subparsers, common) -> None:
     from zsbr.sim.generate import GenerateConfig
     from zsbr.sim.render import RenderConfig
 
-    def generate_default(name: str):
-        return default_of(GenerateConfig, name)
-
     gen = subparsers.add_parser(
         "generate",
         parents=[common],
@@ -23,24 +21,17 @@ def register(subparsers, common) -> None:
         description="TASK writes one file (--out FILE.hdf5); `mixed` writes one file per task into "
         "--out DIR; `demo` is mixed with the small default and last frames rendered at 256 px.",
     )
+    # task, out and episodes mean more here than in one GenerateConfig (mixed and demo: a file per task)
     gen.add_argument("task", choices=[*SIM_TASKS, "mixed", "demo"])
     gen.add_argument("--out", required=True, help="FILE.hdf5 for a task, a directory for mixed/demo")
     gen.add_argument(
         "--episodes", type=int, default=None, help=f"per task (default {DEFAULT_EPISODES}; demo {DEMO_EPISODES})"
     )
-    gen.add_argument("--seed", type=int, default=generate_default("seed"))
-    gen.add_argument("--workers", type=int, default=generate_default("workers"), help="parallel worker processes")
-    gen.add_argument("--noise", type=float, default=generate_default("noise"), help="std of Gaussian action noise")
-    gen.add_argument("--success-fraction", type=float, default=generate_default("success_fraction"))
-    gen.add_argument("--valid-fraction", type=float, default=generate_default("valid_fraction"))
-    gen.add_argument(
-        "--camera-obs",
-        action="append",
-        default=[],
-        metavar="CAMERA",
-        help="also render CAMERA live into obs/CAMERA_image at every step (slow: ~100 ms a step)",
+    add_flags(
+        gen,
+        GenerateConfig,
+        ("seed", "workers", "noise", "success_fraction", "valid_fraction", "camera_obs", "camera_size"),
     )
-    gen.add_argument("--camera-size", type=int, default=generate_default("camera_size"))
     gen.set_defaults(func=run_generate)
 
     ren = subparsers.add_parser(
@@ -48,28 +39,14 @@ def register(subparsers, common) -> None:
         parents=[common],
         help="render camera frames from the saved states of a robomimic file or a raw robosuite demo.hdf5",
     )
-    ren.add_argument("path", metavar="FILE")
-    cameras = default_of(RenderConfig, "cameras")
-    ren.add_argument(
-        "--camera", action="append", default=None, help=f"camera name (repeatable; default {' '.join(cameras)})"
-    )
-    ren.add_argument("--size", type=int, default=default_of(RenderConfig, "size"), help="square image size in pixels")
-    ren.add_argument("--frames", default="last", help="last | all | stride:N | steps:I,J,...")
-    ren.add_argument(
-        "--assets",
-        metavar="DIR",
-        help="raw robosuite files: the robosuite/ folder of the version that recorded them, searched first "
-        "for the meshes and textures the recorded model names",
-    )
+    add_flags(ren, RenderConfig)
     ren.set_defaults(func=run_render)
 
 
 def run_generate(args) -> int:
     from zsbr.sim.generate import GenerateConfig, generate, generate_mixed
 
-    options = config_fields(
-        GenerateConfig, args, exclude=("task", "episodes", "out"), camera_obs=tuple(args.camera_obs)
-    )
+    options = config_fields(GenerateConfig, args, exclude=("task", "episodes", "out"))
     if args.task == "demo":
         print(generate_demo(args.out, args.episodes or DEMO_EPISODES, **options))
         return 0
@@ -89,7 +66,5 @@ def run_generate(args) -> int:
 def run_render(args) -> int:
     from zsbr.sim.render import RenderConfig, render_file
 
-    cameras = tuple(args.camera or default_of(RenderConfig, "cameras"))
-    config = RenderConfig(args.path, cameras, args.size, args.frames, args.assets)
-    print(render_file(config))
+    print(render_file(RenderConfig(**config_fields(RenderConfig, args))))
     return 0

@@ -16,6 +16,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from zsbr.errors import ZsbrError
+from zsbr.flags import option
 from zsbr.sim import envs
 from zsbr.sim.episode import Episode, run_episode
 from zsbr.sim.hdf5_writer import RobomimicWriter
@@ -28,13 +29,17 @@ class GenerateConfig:
     task: str  # can_pick | nut_assembly | office
     episodes: int
     out: str  # the .hdf5 file to write
-    seed: int = 0
-    workers: int = 1  # worker processes (1: in this process)
-    noise: float = 0.02  # std of Gaussian noise added to the arm's actions (action units)
-    success_fraction: float = 0.5  # share of episodes scripted to succeed
-    valid_fraction: float = 0.1  # share of demos in mask/valid
-    camera_obs: tuple[str, ...] = ()  # cameras rendered live into obs/<camera>_image (slow)
-    camera_size: int = 84
+    seed: int = option(0, help="random seed: episode i is seeded by (seed, i) alone")
+    workers: int = option(1, help="parallel worker processes")  # 1: in this process
+    noise: float = option(0.02, help="std of Gaussian action noise")  # added to the arm's actions (action units)
+    success_fraction: float = option(0.5, help="share of episodes scripted to succeed")
+    valid_fraction: float = option(0.1, help="share of demos in mask/valid")
+    camera_obs: tuple[str, ...] = option(
+        (),
+        metavar="CAMERA",
+        help="also render CAMERA live into obs/CAMERA_image at every step (slow: ~100 ms a step)",
+    )
+    camera_size: int = option(84, help="size of the --camera-obs images in pixels")
 
     def __post_init__(self):
         envs.sim_task(self.task)
@@ -50,7 +55,6 @@ class GenerateConfig:
         for message, ok in checks.items():
             if not ok:
                 raise ZsbrError(f"generate config: {message} (got {self})")
-        object.__setattr__(self, "camera_obs", tuple(self.camera_obs))
 
     def intent_success(self, index: int) -> bool:
         """Interleaved: with 0.5, episodes 1, 3, 5, ... are scripted to succeed."""

@@ -27,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from zsbr.errors import ZsbrError
+from zsbr.flags import option
 from zsbr.frames import FrameSelection
 from zsbr.sim import envs, recorded
 from zsbr.storage.atomic import atomic_output
@@ -36,11 +37,18 @@ RENDER_ATTR = "zsbr_render_config"
 
 @dataclass(frozen=True)
 class RenderConfig:
-    path: str
-    cameras: tuple[str, ...] = ("agentview",)
-    size: int = 256
-    frames: str = "last"  # frame selection: last | all | stride:N | steps:I,J,... (zsbr.frames)
-    assets: str | None = None  # raw robosuite files: a robosuite/ folder searched first for recorded assets
+    path: str = option(positional=True, metavar="FILE", help="a robomimic file or a raw robosuite demo.hdf5")
+    cameras: tuple[str, ...] = option(
+        ("agentview",), flag="--camera", help="camera name (repeatable; default %(default)s)"
+    )
+    size: int = option(256, help="square image size in pixels")
+    frames: str = option("last", help="last | all | stride:N | steps:I,J,...")  # a frame selection (zsbr.frames)
+    assets: str | None = option(
+        None,
+        metavar="DIR",
+        help="raw robosuite files: the robosuite/ folder of the version that recorded them, searched first "
+        "for the meshes and textures the recorded model names",
+    )
 
     def __post_init__(self):
         object.__setattr__(self, "frames", str(self.selection))  # one spelling of each selection
@@ -48,7 +56,6 @@ class RenderConfig:
             raise ZsbrError(f"--size {self.size}: use 16..1024 pixels")
         if not self.cameras:
             raise ZsbrError("render: name at least one --camera")
-        object.__setattr__(self, "cameras", tuple(self.cameras))
         if self.assets is not None and not Path(self.assets).is_dir():
             raise ZsbrError(f"--assets {self.assets}: no such folder")
 
