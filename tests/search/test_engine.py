@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from tests.search import synthetic
+from zsbr.log import show_warnings
 from zsbr.search.indexes import index_dir, update_index
 from zsbr.search.search import SearchRequest, search_in
 from zsbr.storage import db
@@ -111,7 +112,8 @@ def test_an_index_never_answers_for_another_model(built):
     assert table.num_rows == 0 and "index" not in method
 
 
-def test_a_damaged_index_file_is_searched_around_and_rebuilt(tmp_path, caplog):
+def test_a_damaged_index_file_is_searched_around_and_rebuilt(tmp_path, capsys):
+    show_warnings()  # as the CLI shows them: on stderr
     warehouse = Warehouse(tmp_path / "w")
     written = synthetic.write(warehouse, episodes=60, steps=10, dim=32, boxes=4)
     update = update_index(warehouse, "frame_embeds", synthetic.CLIP, min_vectors=0)
@@ -119,7 +121,7 @@ def test_a_damaged_index_file_is_searched_around_and_rebuilt(tmp_path, caplog):
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # truncated
     q = synthetic.query(9, written.dim)
     got, method = hits(warehouse, SearchRequest("q", "d", top=5), q, exact_rows=0)
-    assert "frame: exact 600" in method and "zsbr index --rebuild" in caplog.text
+    assert "frame: exact 600" in method and "zsbr index --rebuild" in capsys.readouterr().err
     assert [(h["episode_id"], h["step_index"]) for h in got] == [
         (e, s) for e, s, _ in reference(written, q, "text")[:5]
     ]
