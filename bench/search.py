@@ -11,10 +11,10 @@ zsbr.storage.vectors.VectorFile, as a search reads them.
 For each size, in one run:
   build    the index as `zsbr index` builds it (the same plan, training sample and batches): seconds,
            bytes on disk;
-  index    per query: the index's candidates (zsbr.search.engine.RERANK of them) re-ranked exactly
+  index    per query: the index's candidates (zsbr.search.ann.rerank_depth of them) re-ranked exactly
            over the memory-mapped vector file, as the engine does (less its DuckDB row lookup,
-           which bench/search.py does not measure); p50/p95 latency, recall@10 against exact, at
-           the plan's nprobe, at twice it, and with four times the candidates; resident memory added while searching, measured in
+           which bench/search.py does not measure); p50/p95 latency after WARM_UP untimed queries,
+           recall@10 against exact, at the plan's nprobe, at half it, and with twice the candidates; resident memory added while searching, measured in
            a fresh process that maps the index and the vectors;
   exact    the brute-force top-10 over the same file, one query at a time: p50 latency and memory.
 
@@ -42,13 +42,13 @@ sys.path.insert(0, str(ROOT))
 from bench.baseline import add_baseline_argument, compare  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
 from zsbr.search import ann  # noqa: E402
-from zsbr.search.engine import RERANK  # noqa: E402
 from zsbr.storage import vectors  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 DIM, SCENES, EPISODE_FRAMES = 512, 1_000, 250
 CHUNK = 250_000  # vectors generated (and exact-scored) at a time
 K = 10
+WARM_UP = 20  # queries run before the timed ones
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -73,7 +73,7 @@ def chunk_vectors(start: int, m: int, seed: int = 0) -> np.ndarray:
 
 
 def text_queries(n: int, seed: int = 0) -> np.ndarray:
-    common, scenes = _basis(seed)
+    common, scenes = _basis()
     rng = np.random.default_rng([seed, 2])
     return _unit(0.3 * common + scenes[rng.integers(SCENES, size=n)] + 1.0 * _unit(rng.standard_normal((n, DIM))))
 
@@ -135,8 +135,10 @@ def search_phase(args) -> dict:
     truth = np.load(args.truth)
     base = _rss()
     index = ann.load(Path(args.index), mapped=True)
-    out = {}
-    for nprobe, rerank in ((args.nprobe, RERANK), (2 * args.nprobe, RERANK), (args.nprobe, 4 * RERANK)):
+    out, depth = {}, ann.rerank_depth(args.count)
+    for q in text_queries(WARM_UP, seed=1):  # untimed: the index's and the vectors' pages come into memory
+        ann.search(index, q, depth, args.nprobe)
+    for nprobe, rerank in ((args.nprobe, depth), (args.nprobe // 2, depth), (args.nprobe, 2 * depth)):
         latencies, recalls, peak = [], [], 0
         for q, true_ids in zip(queries, truth):
             began = time.perf_counter()

@@ -47,7 +47,7 @@ class IndexPlan:
         # where 8 values to a byte ranks too coarsely to hand the right candidates over)
         lists = min(2 ** round(math.log2(max(count, 1)) / 2), count // TRAIN_PER_LIST, 65_536)
         nlist = 2 ** max(0, math.floor(math.log2(max(lists, 1))))
-        return cls(nlist=nlist, dim=-(-dim // 8) * 8, nprobe=min(nlist, max(64, nlist // 16)))
+        return cls(nlist=nlist, dim=-(-dim // 8) * 8, nprobe=min(nlist, max(64, nlist // 32)))
 
     @property
     def train_size(self) -> int:
@@ -57,6 +57,13 @@ class IndexPlan:
     @property
     def factory(self) -> str:
         return f"IVF{self.nlist}_HNSW32,PQ{self.dim // (8 if self.dim >= 256 else 2)}"
+
+
+def rerank_depth(count: int) -> int:
+    """Candidates to re-rank exactly out of an index of `count` vectors: ~1 in 2,500, 1,024 to 8,192.
+    Denser data needs more (bench/search.py: recall@10 0.99 at 10^6 with 1,024, 0.91 at 10^7 with
+    1,024 and 0.99 with 4,096)."""
+    return min(8_192, max(1_024, count // 2_500))
 
 
 def padded(vectors: np.ndarray, dim: int) -> np.ndarray:

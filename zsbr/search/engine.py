@@ -30,7 +30,6 @@ BATCH_ROWS = 32_768
 # Rows in scope at or below which an exact scan is the answer (it is as fast as the index there:
 # bench/search.py, "exact vs index"); above, the index's candidates are re-ranked exactly.
 EXACT_ROWS = 262_144
-RERANK = 1_024  # candidates re-ranked exactly, at least (recall@10 >= 0.95 in bench/search.py)
 UNITS = ("frame", "episode")
 
 
@@ -99,7 +98,7 @@ class KindSearch:
     def indexed(self, snapshot, query: np.ndarray, best: Best, in_scope: int) -> str:
         """Candidates from the index, re-ranked exactly; the tail after it scanned exactly."""
         covered = min(snapshot.count_vectors, self.file.count)
-        wanted = max(RERANK, 8 * best.keep)
+        wanted = max(ann.rerank_depth(snapshot.count_indexed), 8 * best.keep)
         # a scope narrower than the index: ask for as many more as it keeps fewer
         wanted = int(wanted * max(1.0, snapshot.count_indexed / max(in_scope, 1)))
         index_query = self.kind.index_query(query)
