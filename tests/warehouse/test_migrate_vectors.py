@@ -7,7 +7,7 @@ import numpy as np
 
 from tests.warehouse.test_migrations import build
 from zsbr.storage import db, vectors
-from zsbr.storage.warehouse import Warehouse
+from zsbr.storage.warehouse import FORMAT_VERSION, Warehouse
 
 KEYS = [("d", f"ep_{e}", s, "cam") for e in range(3) for s in (4, 9)]
 
@@ -43,7 +43,7 @@ def test_vectors_move_to_their_files_exactly(tmp_path):
     stale.write_bytes(b"\xff" * 1000)
     db.refresh_views(warehouse)
     with db.read(warehouse) as con:
-        assert con.execute("SELECT value FROM zsbr_meta WHERE key = 'format_version'").fetchall() == [("4",)]
+        assert con.execute("SELECT value FROM zsbr_meta WHERE key = 'format_version'").fetchall() == [(str(FORMAT_VERSION),)]
         frame_ids = dict(
             con.execute("SELECT (dataset, episode_id, step_index, camera), frame_id FROM frame_keys").fetchall()
         )
