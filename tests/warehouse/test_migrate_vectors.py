@@ -43,7 +43,9 @@ def test_vectors_move_to_their_files_exactly(tmp_path):
     stale.write_bytes(b"\xff" * 1000)
     db.refresh_views(warehouse)
     with db.read(warehouse) as con:
-        assert con.execute("SELECT value FROM zsbr_meta WHERE key = 'format_version'").fetchall() == [(str(FORMAT_VERSION),)]
+        assert con.execute("SELECT value FROM zsbr_meta WHERE key = 'format_version'").fetchall() == [
+            (str(FORMAT_VERSION),)
+        ]
         frame_ids = dict(
             con.execute("SELECT (dataset, episode_id, step_index, camera), frame_id FROM frame_keys").fetchall()
         )
