@@ -36,8 +36,8 @@ run says so ("dropped ...").
     .venv/bin/python bench/embed.py --frames 4 --bf16-frames 0 --baseline 9b09bd4 [--baseline HEAD~3]
 
 A bench script wires it in with `add_baseline_argument(parser)` and, where `args.baseline` is
-given, `return compare(__file__, argv, args.baseline, FIGURES, rounds=args.baseline_rounds,
-output="bench/out/<name>.json")`, FIGURES being (label, getter of its JSON, format) rows.
+given, `return compare_args(__file__, args, argv, FIGURES, "bench/out/<name>.json")`, FIGURES
+being (label, getter of its JSON, format) rows.
 """
 
 from __future__ import annotations
@@ -538,3 +538,12 @@ def compare(
     if failed:
         print(f"failed: {', '.join(failed)} (their stderr is above)", file=sys.stderr)
     return 1 if failed else 0
+
+
+def compare_args(
+    script: str | Path, args, argv: Sequence[str] | None, figures: list[Figure], output: str, **options
+) -> int:
+    """`compare` as a bench's main calls it: the revisions and rounds its --baseline flags parsed
+    into `args`, its argv as given (None: sys.argv[1:]); `options` as compare takes them."""
+    argv = sys.argv[1:] if argv is None else argv
+    return compare(script, argv, args.baseline, figures, rounds=args.baseline_rounds, output=output, **options)

@@ -30,7 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # tests.fixtures and tests.processes: real-format files, real processes
 
-from bench.baseline import add_baseline_argument, compare  # noqa: E402
+from bench.baseline import add_baseline_argument, compare_args  # noqa: E402
 from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
 from tests.processes import Poller, zsbr_command  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
@@ -146,15 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     add_baseline_argument(parser)
     args = parser.parse_args(argv)
     if args.baseline:
-        return compare(
-            __file__,
-            sys.argv[1:] if argv is None else argv,
-            args.baseline,
-            FIGURES,
-            rounds=args.baseline_rounds,
-            output=f"bench/out/concurrency_{args.models}.json",
-            parse_stdout=parse_stdout,
-        )
+        output = f"bench/out/concurrency_{args.models}.json"
+        return compare_args(__file__, args, argv, FIGURES, output, parse_stdout=parse_stdout)
     load_before = os.getloadavg()
     dtype = "bf16" if args.models == "default" and cpu_has_bf16() else "fp32"
     with tempfile.TemporaryDirectory() as tmp:

@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))  # tests.fixtures builds the frames in the real ro
 
 import torch  # noqa: E402
 
-from bench.baseline import add_baseline_argument, compare  # noqa: E402
+from bench.baseline import add_baseline_argument, compare_args  # noqa: E402
 from bench.columns import format_columns  # noqa: E402
 from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
 from zsbr.embed import EmbedConfig, fill_missing_crops, run_embed  # noqa: E402
@@ -287,14 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.baseline:
         output = "bench/out/embed.json" if args.out == OUT / "embed.json" else str(args.out)
-        return compare(
-            __file__,
-            sys.argv[1:] if argv is None else argv,
-            args.baseline,
-            figures(args.dtypes.split(",")),
-            rounds=args.baseline_rounds,
-            output=output,
-        )
+        return compare_args(__file__, args, argv, figures(args.dtypes.split(",")), output)
     torch.set_num_threads(args.threads)
     models_dir = OUT / "models" / args.size
     if not all((models_dir / f / "config.json").is_file() for f in (args.detector, "clip")):

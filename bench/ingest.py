@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))  # this checkout's zsbr and bench/, as the other b
 
 import numpy as np  # noqa: E402
 
-from bench.baseline import add_baseline_argument, compare  # noqa: E402
+from bench.baseline import add_baseline_argument, compare_args  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "out"
@@ -292,14 +292,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.baseline and not args.phase:
         output = "bench/out/ingest_lerobot.json" if args.format == "lerobot" else "bench/out/ingest.json"
-        return compare(
-            __file__,
-            sys.argv[1:] if argv is None else argv,
-            args.baseline,
-            figures(args.format),
-            rounds=args.baseline_rounds,
-            output=output,
-        )
+        return compare_args(__file__, args, argv, figures(args.format), output)
     if args.phase:
         name, *rest = args.phase
         phases = {

@@ -40,7 +40,7 @@ import pyarrow as pa
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.baseline import add_baseline_argument, compare  # noqa: E402
+from bench.baseline import add_baseline_argument, compare_args  # noqa: E402
 from bench.columns import format_columns  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
 from zsbr.retrieve.retrieve import RetrieveConfig, retrieve  # noqa: E402
@@ -446,14 +446,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     sizes = [int(x) for x in args.frames.split(",")]
     if args.baseline:
-        return compare(
-            __file__,
-            sys.argv[1:] if argv is None else argv,
-            args.baseline,
-            figures(sizes),
-            rounds=args.baseline_rounds,
-            output="bench/out/retrieve.json",
-        )
+        return compare_args(__file__, args, argv, figures(sizes), "bench/out/retrieve.json")
     from zsbr.models import load_clip, load_detector
     from zsbr.models.tiny import write_random_models
 

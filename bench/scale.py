@@ -37,7 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # tests.fixtures builds the frames in the real robomimic format
 
-from bench.baseline import add_baseline_argument, compare  # noqa: E402
+from bench.baseline import add_baseline_argument, compare_args  # noqa: E402
 from bench.columns import format_columns  # noqa: E402
 from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
 from zsbr.embed import EmbedConfig, run_embed  # noqa: E402
@@ -225,14 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.baseline:
         output = "bench/out/scale.json" if args.out == OUT / "scale.json" else str(args.out)
         parts = figures(args.only != "ingest", args.only != "embed" and args.ingest_gb > 0)
-        return compare(
-            __file__,
-            sys.argv[1:] if argv is None else argv,
-            args.baseline,
-            parts,
-            rounds=args.baseline_rounds,
-            output=output,
-        )
+        return compare_args(__file__, args, argv, parts, output)
     import ray
 
     embed, ingest_gb = args.only != "ingest", args.ingest_gb if args.only != "embed" else 0

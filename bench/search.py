@@ -39,7 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.baseline import add_baseline_argument, compare  # noqa: E402
+from bench.baseline import add_baseline_argument, compare_args  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
 from zsbr.search import ann  # noqa: E402
 from zsbr.storage import vectors  # noqa: E402
@@ -269,14 +269,8 @@ def main() -> int:
     add_baseline_argument(parser)
     args = parser.parse_args()
     if args.baseline:
-        return compare(
-            __file__,
-            sys.argv[1:],
-            args.baseline,
-            figures([int(n) for n in args.sizes.split(",")]),
-            rounds=args.baseline_rounds,
-            output="bench/out/search.json",
-        )
+        sizes = [int(n) for n in args.sizes.split(",")]
+        return compare_args(__file__, args, None, figures(sizes), "bench/out/search.json")
     if args.phase == "search":
         print(json.dumps(search_phase(args)))
         return 0

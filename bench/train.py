@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from bench.baseline import add_baseline_argument, compare  # noqa: E402
+from bench.baseline import add_baseline_argument, compare_args  # noqa: E402
 from tests.fixtures.robomimic import write_robomimic_hdf5  # noqa: E402
 from zsbr.entry import entry_point  # noqa: E402
 from zsbr.ingest import IngestConfig, ingest_source  # noqa: E402
@@ -160,14 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     add_baseline_argument(parser)
     args = parser.parse_args(argv)
     if args.baseline:
-        return compare(
-            __file__,
-            sys.argv[1:] if argv is None else argv,
-            args.baseline,
-            FIGURES,
-            rounds=args.baseline_rounds,
-            output="bench/out/train.json",
-        )
+        return compare_args(__file__, args, argv, FIGURES, "bench/out/train.json")
     if args.threads:
         torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:

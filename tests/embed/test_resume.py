@@ -10,6 +10,7 @@ import pytest
 
 from tests.embed.helpers import assert_rows_close, cached, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
+from tests.fixtures.models import pair_flags
 from tests.processes import wait_for_progress, zsbr_command
 from zsbr.embed import run_embed
 
@@ -27,10 +28,7 @@ def embed_command(warehouse, tiny_models) -> list[str]:
         "stride:2",
         "--batch-size",
         "1",
-        "--detector",
-        tiny_models["owlvit"],
-        "--clip",
-        tiny_models["clip"],
+        *pair_flags(tiny_models),
     )
 
 

@@ -21,6 +21,7 @@ import pytest
 
 from tests.fixtures.ingested import ingest_file
 from tests.fixtures.lerobot import write_lerobot_v21
+from tests.fixtures.models import pair_flags
 from tests.fixtures.robomimic import write_robomimic_hdf5
 from zsbr.cli import main
 from zsbr.embed.config import EmbedConfig
@@ -85,10 +86,7 @@ def pipeline(tmp_path_factory, tiny_models) -> Pipeline:
                 "add",
                 TASK,
                 *prompts,
-                "--detector",
-                tiny_models["owlvit"],
-                "--clip",
-                tiny_models["clip"],
+                *pair_flags(tiny_models),
                 "--threshold",
                 "0",
                 *flags,

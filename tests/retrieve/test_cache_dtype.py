@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from tests.fixtures.models import pair_flags
 from zsbr.cli import main
 from zsbr.embed import EmbedConfig, run_embed
 from zsbr.errors import ZsbrError
@@ -31,10 +32,7 @@ def test_the_cache_decides_the_dtype_and_auto_breaks_ties(cached_warehouse, tiny
         with pytest.raises(ZsbrError, match="fp32 and bf16: choose one with --dtype"):  # neither cached one
             cache_dtype(con, "demo", *keys, device="cuda")
     models = [
-        "--detector",
-        tiny_models["owlvit"],
-        "--clip",
-        tiny_models["clip"],
+        *pair_flags(tiny_models),
         "--warehouse",
         str(cached_warehouse.root),
     ]

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from tests.fixtures.cached import PEG_PROMPTS
+from tests.fixtures.models import pair_flags
 from zsbr.cli import main
 
 
 def test_retrieve_a_catalog_and_a_user_task(cached_warehouse, tiny_models, capsys):
     root = ["--warehouse", str(cached_warehouse.root)]
-    models = ["--detector", tiny_models["owlvit"], "--clip", tiny_models["clip"]]
+    models = pair_flags(tiny_models)
     assert (
         main(["retrieve", "nut_assembly", "--dataset", "demo", "--skip-incomplete", "--metrics", *models, *root]) == 0
     )
@@ -16,29 +18,7 @@ def test_retrieve_a_catalog_and_a_user_task(cached_warehouse, tiny_models, capsy
     assert "these scores are meaningless" in out and "metrics over 8 labelled episodes" in out
     assert "accuracy" in out and "F1" in out
 
-    assert (
-        main(
-            [
-                "task",
-                "add",
-                "peg_right",
-                "--detect",
-                "wooden peg",
-                "--success",
-                "wooden square nut on wooden rod",
-                "--failure",
-                "wooden rod",
-                "--detector",
-                tiny_models["owlvit"],
-                "--clip",
-                tiny_models["clip"],
-                "--crop",
-                "whole",
-                *root,
-            ]
-        )
-        == 0
-    )
+    assert main(["task", "add", "peg_right", *PEG_PROMPTS, *pair_flags(tiny_models), "--crop", "whole", *root]) == 0
     for _ in range(2):  # a rerun replaces the rows, never adds to them
         assert main(["retrieve", "peg_right", "--dataset", "demo", *root]) == 0
     capsys.readouterr()
@@ -73,44 +53,13 @@ def test_retrieve_a_catalog_and_a_user_task(cached_warehouse, tiny_models, capsy
 
 def test_retrieve_errors_name_the_fix(cached_warehouse, tiny_models, capsys):
     root = ["--warehouse", str(cached_warehouse.root)]
-    assert (
-        main(
-            [
-                "retrieve",
-                "nut_assembly",
-                "--dataset",
-                "demo",
-                "--detector",
-                tiny_models["owlvit"],
-                "--clip",
-                tiny_models["clip"],
-                "--dtype",
-                "bf16",
-                *root,
-            ]
-        )
-        == 2
-    )
+    nut_on_demo = ["retrieve", "nut_assembly", "--dataset", "demo"]
+    assert main([*nut_on_demo, *pair_flags(tiny_models), "--dtype", "bf16", *root]) == 2
     err = capsys.readouterr().err
     assert "no cached boxes from detector owlvit:" in err and "pass --detector" in err
     assert main(["retrieve", "no_such_task", "--dataset", "demo", *root]) == 2
     assert "no task 'no_such_task'" in capsys.readouterr().err
-    assert (
-        main(
-            [
-                "retrieve",
-                "nut_assembly",
-                "--dataset",
-                "demo",
-                "--detector",
-                tiny_models["owlv2"],
-                "--clip",
-                tiny_models["clip"],
-                *root,
-            ]
-        )
-        == 2
-    )
+    assert main([*nut_on_demo, *pair_flags(tiny_models, "owlv2"), *root]) == 2
     assert "--fill-missing-crops --task nut_assembly" in capsys.readouterr().err
 
 
@@ -125,43 +74,11 @@ def test_retrieve_defaults_to_the_models_the_dataset_was_embedded_with(cached_wa
     assert f"--detector {tiny_models['owlvit']}" in err and f"--detector {tiny_models['owlv2']}" in err
 
     # a flag picks among them, the other model comes from the cached pair; so does the task's own pair
-    assert (
-        main(
-            [
-                "retrieve",
-                "nut_assembly",
-                "--dataset",
-                "demo",
-                "--detector",
-                tiny_models["owlvit"],
-                "--skip-incomplete",
-                *root,
-            ]
-        )
-        == 0
-    )
+    nut_on_demo = ["retrieve", "nut_assembly", "--dataset", "demo"]
+    assert main([*nut_on_demo, "--detector", tiny_models["owlvit"], "--skip-incomplete", *root]) == 0
     assert "clip clip:clip:" in capsys.readouterr().out
-    assert (
-        main(
-            [
-                "task",
-                "add",
-                "peg_v1",
-                "--detect",
-                "wooden peg",
-                "--success",
-                "nut on rod",
-                "--failure",
-                "rod",
-                "--detector",
-                tiny_models["owlvit"],
-                "--clip",
-                tiny_models["clip"],
-                *root,
-            ]
-        )
-        == 0
-    )
+    prompts = ["--detect", "wooden peg", "--success", "nut on rod", "--failure", "rod"]
+    assert main(["task", "add", "peg_v1", *prompts, *pair_flags(tiny_models), *root]) == 0
     assert main(["retrieve", "peg_v1", "--dataset", "demo", "--skip-incomplete", *root]) == 0
     assert "detector owlvit:owlvit:" in capsys.readouterr().out
 

@@ -21,6 +21,8 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
+from tests.fixtures.cached import PEG_PROMPTS
+from tests.fixtures.models import pair_flags
 from zsbr.cli import main
 from zsbr.storage import cache, db
 from zsbr.storage.warehouse import Warehouse
@@ -129,30 +131,8 @@ def build_warehouse(root: Path, frames: int, detector, clip, tiny_models) -> War
     with db.write(warehouse) as con:
         register(con, detector, clip)
         con.execute("CHECKPOINT")
-    assert (
-        main(
-            [
-                "task",
-                "add",
-                TASK,
-                "--detect",
-                "wooden peg",
-                "--success",
-                "wooden square nut on wooden rod",
-                "--failure",
-                "wooden rod",
-                "--detector",
-                tiny_models["owlvit"],
-                "--clip",
-                tiny_models["clip"],
-                "--no-detection-rule",
-                "whole_image",
-                "--warehouse",
-                str(warehouse.root),
-            ]
-        )
-        == 0
-    )
+    flags = [*PEG_PROMPTS, *pair_flags(tiny_models), "--no-detection-rule", "whole_image"]
+    assert main(["task", "add", TASK, *flags, "--warehouse", str(warehouse.root)]) == 0
     return warehouse
 
 
@@ -172,10 +152,7 @@ def retrieve_peak(warehouse: Warehouse, tiny_models, log: Path) -> tuple[int, st
         DATASET,
         "--warehouse",
         str(warehouse.root),
-        "--detector",
-        tiny_models["owlvit"],
-        "--clip",
-        tiny_models["clip"],
+        *pair_flags(tiny_models),
     ]
     report = log.with_suffix(".rusage")
     with open(log, "wb") as out:

@@ -78,27 +78,10 @@ def shared_cache(tmp_path_factory, tiny_models):
     clip, configs = tiny_models["clip"], []
     if BRIDGE_FILE.exists():
         ingest_file(warehouse, BRIDGE, "bridge", fmt="rlds")
+        bridge = {"clip": clip, "camera": "image_0", "dtype": "fp32", "top_k": TOP_K, "k_crop": K_CROP}
         configs += [
-            EmbedConfig(
-                "bridge",
-                detector=tiny_models["owlvit"],
-                clip=clip,
-                camera="image_0",
-                frames="all",
-                dtype="fp32",
-                top_k=TOP_K,
-                k_crop=K_CROP,
-            ),
-            EmbedConfig(
-                "bridge",
-                detector=tiny_models["owlv2"],
-                clip=clip,
-                camera="image_0",
-                frames="last",
-                dtype="fp32",
-                top_k=TOP_K,
-                k_crop=K_CROP,
-            ),
+            EmbedConfig("bridge", detector=tiny_models["owlvit"], frames="all", **bridge),
+            EmbedConfig("bridge", detector=tiny_models["owlv2"], frames="last", **bridge),
         ]
     if G1_FILE.exists():
         ingest_file(warehouse, G1, "g1", fmt="lerobot", frames="stride:60", skip_missing_videos=True)

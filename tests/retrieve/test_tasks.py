@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from tests.fixtures.cached import PEG_PROMPTS
 from zsbr import catalog
 from zsbr.cli import main
 from zsbr.errors import ZsbrError
@@ -94,28 +95,9 @@ def test_add_replace_and_remove_user_tasks(warehouse):
 
 def test_task_cli(warehouse, capsys):
     root = ["--warehouse", str(warehouse.root)]
+    owlv2 = ["--detector", "google/owlv2-base-patch16"]
     assert (
-        main(
-            [
-                "task",
-                "add",
-                "peg_right",
-                "--detect",
-                "wooden peg",
-                "--detect",
-                "peg",
-                "--success",
-                "wooden square nut on wooden rod",
-                "--failure",
-                "wooden rod",
-                "--detector",
-                "google/owlv2-base-patch16",
-                "--frame-rule",
-                "max",
-                *root,
-            ]
-        )
-        == 0
+        main(["task", "add", "peg_right", *PEG_PROMPTS, "--detect", "peg", *owlv2, "--frame-rule", "max", *root]) == 0
     )
     assert "added task peg_right" in capsys.readouterr().out
     assert main(["task", "show", "peg_right", *root]) == 0

@@ -86,6 +86,11 @@ def one_thread():
     torch.set_num_threads(before)
 
 
+def train_prior(warehouse: Warehouse) -> list[str]:
+    """`zsbr train` over the prior dataset of `warehouse`, before its selection options."""
+    return ["train", "--warehouse", str(warehouse.root), "--dataset", "prior"]
+
+
 def br_config(steps=6, vae_steps=40, **section) -> TrainConfig:
     spec = build_config("prior", "behavior_retrieval", task_data="task", steps=steps).to_dict()
     spec["policy"].update(rnn_hidden=16)
@@ -156,28 +161,8 @@ def test_train_cli_runs_behavior_retrieval_and_records_what_it_retrieved(br_ware
         "[behavior_retrieval]\nvae_steps = 30\n"
     )
     out = tmp_path / "run"
-    assert (
-        main(
-            [
-                "train",
-                "--warehouse",
-                str(br_warehouse.root),
-                "--dataset",
-                "prior",
-                "--selection",
-                "behavior_retrieval",
-                "--task-data",
-                "task",
-                "--config",
-                str(config),
-                "--steps",
-                "3",
-                "--out",
-                str(out),
-            ]
-        )
-        == 0
-    )
+    options = ["--selection", "behavior_retrieval", "--task-data", "task", "--config", str(config)]
+    assert main([*train_prior(br_warehouse), *options, "--steps", "3", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "retrieved" in printed and "of task data 'task'" in printed
     selection = json.loads((out / run_dir.SELECTION_FILE).read_text())
@@ -204,23 +189,7 @@ def test_train_cli_runs_behavior_retrieval_and_records_what_it_retrieved(br_ware
 @pytest.mark.sim
 def test_train_cli_refuses_bad_task_data_in_one_line_writing_nothing(br_warehouse, tmp_path, capsys, options, message):
     out = tmp_path / "run"
-    assert (
-        main(
-            [
-                "train",
-                "--warehouse",
-                str(br_warehouse.root),
-                "--dataset",
-                "prior",
-                *options,
-                "--steps",
-                "2",
-                "--out",
-                str(out),
-            ]
-        )
-        == 2
-    )
+    assert main([*train_prior(br_warehouse), *options, "--steps", "2", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not out.exists() or not any(out.iterdir())

@@ -58,22 +58,9 @@ def test_a_killed_run_resumes_to_the_uninterrupted_result(ingested_low_dim, tmp_
     config_file = tmp_path / "config.json"
     config_file.write_text(json.dumps(config))
     killed = tmp_path / "killed"
-    command = [
-        sys.executable,
-        "-m",
-        "zsbr.cli",
-        "train",
-        "--warehouse",
-        str(ingested_low_dim.root),
-        "--dataset",
-        DATASET,
-        "--selection",
-        "all",
-        "--config",
-        str(config_file),
-        "--out",
-        str(killed),
-    ]
+    train = ["train", "--warehouse", str(ingested_low_dim.root), "--dataset", DATASET, "--selection", "all"]
+    train += ["--config", str(config_file)]
+    command = [sys.executable, "-m", "zsbr.cli", *train, "--out", str(killed)]
     child = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     metrics = killed / run_dir.METRICS_FILE
     deadline = time.monotonic() + 120
@@ -88,24 +75,7 @@ def test_a_killed_run_resumes_to_the_uninterrupted_result(ingested_low_dim, tmp_
     assert main(["train", "--warehouse", str(ingested_low_dim.root), "--resume", str(killed)]) == 0
     assert json.loads((killed / run_dir.SUMMARY_FILE).read_text())["steps"] == steps
     whole = tmp_path / "whole"
-    assert (
-        main(
-            [
-                "train",
-                "--warehouse",
-                str(ingested_low_dim.root),
-                "--dataset",
-                DATASET,
-                "--selection",
-                "all",
-                "--config",
-                str(config_file),
-                "--out",
-                str(whole),
-            ]
-        )
-        == 0
-    )
+    assert main([*train, "--out", str(whole)]) == 0
     assert_same_run(whole, killed)
 
 

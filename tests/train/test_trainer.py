@@ -57,21 +57,8 @@ def test_checkpoint_reloads_bit_identically(ingested_low_dim, tmp_path):
 def test_train_cli_runs_and_refuses_a_used_run_directory(ingested_low_dim, tmp_path, capsys):
     config = tmp_path / "tiny.toml"
     config.write_text("[policy]\nrnn_hidden = 8\n[optim]\nbatch_size = 50\n")
-    args = [
-        "train",
-        "--warehouse",
-        str(ingested_low_dim.root),
-        "--dataset",
-        DATASET,
-        "--selection",
-        "all",
-        "--out",
-        str(tmp_path / "cli_run"),
-        "--config",
-        str(config),
-        "--epochs",
-        "1",
-    ]
+    args = ["train", "--warehouse", str(ingested_low_dim.root), "--dataset", DATASET, "--selection", "all"]
+    args += ["--out", str(tmp_path / "cli_run"), "--config", str(config), "--epochs", "1"]
     assert main(args) == 0
     assert "trained all on 6 episodes" in capsys.readouterr().out
     assert main(args) == 2

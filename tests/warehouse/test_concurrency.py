@@ -14,6 +14,7 @@ import pytest
 
 from tests.embed.helpers import assert_rows_close, cached, rows
 from tests.fixtures.ingested import LENGTHS, ingest_robomimic
+from tests.fixtures.models import pair_flags
 from tests.processes import run_zsbr, wait_for_progress, zsbr_command
 from tests.warehouse.conftest import BIG_COUNTS
 from zsbr.embed import run_embed
@@ -43,10 +44,7 @@ def embed_process(warehouse, tiny_models, dataset="demo", frames="all") -> subpr
         "agentview",
         "--batch-size",
         "1",
-        "--detector",
-        tiny_models["owlvit"],
-        "--clip",
-        tiny_models["clip"],
+        *pair_flags(tiny_models),
     )
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
@@ -208,10 +206,7 @@ def test_kill_9_of_one_writer_loses_nothing_of_the_other(ingested, big_hdf5, tin
         "big",
         "--camera",
         "agentview",
-        "--detector",
-        tiny_models["owlvit"],
-        "--clip",
-        tiny_models["clip"],
+        *pair_flags(tiny_models),
     )
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     assert f"{kept} already cached, {100 - kept} computed" in rerun.stdout

@@ -11,6 +11,7 @@ import pytest
 
 from tests.fixtures.disk import fill
 from tests.fixtures.ingested import LENGTHS
+from tests.fixtures.models import pair_flags
 from tests.processes import run_zsbr
 
 CACHE = (
@@ -36,10 +37,7 @@ def embed(root, tiny_models):
         "1",
         "--camera",
         "agentview",
-        "--detector",
-        tiny_models["owlvit"],
-        "--clip",
-        tiny_models["clip"],
+        *pair_flags(tiny_models),
         "--warehouse",
         str(root),
     )

@@ -122,6 +122,16 @@ class WaypointPolicy:
 
         return target
 
+    def release(self, yaw: float | None = None) -> Phase:
+        """Open the gripper where it is (at `yaw`, or the yaw it has), for 10 steps at least."""
+        return Phase(
+            "release",
+            lambda: Waypoint(self.eef_pos(), self.eef_yaw() if yaw is None else yaw, OPEN),
+            pos_tol=np.inf,
+            yaw_tol=np.inf,
+            min_steps=10,
+        )
+
     def retreat(self, clear_z: float) -> list[Phase]:
         """Open-handed: straight up to `clear_z`, then back to the start pose, out of the cameras' way."""
         return [

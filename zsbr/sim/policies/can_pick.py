@@ -43,9 +43,7 @@ def make_policy(env, intent_success: bool, rng: np.random.Generator, noise: floa
         Phase("lift", policy.straight_up(CARRY_Z, CLOSED), pos_tol=0.02),
         Phase("transport", lambda: Waypoint(np.array([*goal, CARRY_Z]), grasp_yaw, CLOSED), pos_tol=0.015),
         Phase("lower", lambda: Waypoint(np.array([*goal, goal_z]), grasp_yaw, CLOSED), pos_tol=0.015),
-        Phase(
-            "release", lambda: Waypoint(policy.eef_pos(), grasp_yaw, OPEN), pos_tol=np.inf, yaw_tol=np.inf, min_steps=10
-        ),
+        policy.release(grasp_yaw),
         *policy.retreat(CARRY_Z),
     ]
     return policy

@@ -67,13 +67,7 @@ def make_policy(env, intent_success: bool, rng: np.random.Generator, noise: floa
             speed=2 * LOWER_SPEED,
         ),
         Phase("lower", lambda: over_peg(RELEASE_NUT_Z), pos_tol=0.004, yaw_tol=0.03, max_steps=80, speed=LOWER_SPEED),
-        Phase(
-            "release",
-            lambda: Waypoint(policy.eef_pos(), policy.eef_yaw(), OPEN),
-            pos_tol=np.inf,
-            yaw_tol=np.inf,
-            min_steps=10,
-        ),
+        policy.release(),
         *policy.retreat(CARRY_Z),
     ]
     return policy

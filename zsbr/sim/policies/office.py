@@ -51,13 +51,7 @@ def make_policy(env, intent_success: bool, rng: np.random.Generator, noise: floa
         Phase("lift", policy.straight_up(carry_z, CLOSED), pos_tol=0.02, yaw_tol=np.inf),
         Phase("transport", lambda: goal(carry_z), pos_tol=0.01, yaw_tol=np.inf),
         Phase("lower", lambda: goal(release_z), pos_tol=0.01, yaw_tol=np.inf),
-        Phase(
-            "release",
-            lambda: Waypoint(policy.eef_pos(), policy.eef_yaw(), OPEN),
-            pos_tol=np.inf,
-            yaw_tol=np.inf,
-            min_steps=10,
-        ),
+        policy.release(),
         *policy.retreat(carry_z),
     ]
     return policy
