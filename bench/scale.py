@@ -88,10 +88,7 @@ def run_local(tmp: Path, source: Path, models: dict, args, threads: int) -> dict
     summary = run_embed(warehouse, config(models, args), builder=builder, progress=False)
     steady, rate = builder.steady(summary.count_planned)
     return {
-        "engine": f"local {threads}t",
-        "frames": summary.count_planned,
-        "seconds": summary.seconds,
-        "frames_per_s": summary.count_planned / summary.seconds,
+        **_embed_rates(f"local {threads}t", summary),
         "steady_seconds": steady,
         "steady_frames_per_s": rate,
         "startup_seconds": builder.seconds,
@@ -100,16 +97,19 @@ def run_local(tmp: Path, source: Path, models: dict, args, threads: int) -> dict
     }
 
 
+def _embed_rates(engine: str, summary) -> dict:
+    """An embed run's engine, frames, seconds and frames/s (an EmbedSummary)."""
+    frames = summary.count_planned
+    return {"engine": engine, "frames": frames, "seconds": summary.seconds, "frames_per_s": frames / summary.seconds}
+
+
 def run_ray(tmp: Path, source: Path, models: dict, args, workers: int) -> dict:
     warehouse = fresh_warehouse(tmp, f"ray{workers}", source)
     summary = run_embed(warehouse, config(models, args, engine="ray", workers=workers), progress=False)
     report = summary.engine_report
     steady = report.last_done_at - report.first_done_at  # first mapper call's end to the last's
     return {
-        "engine": f"ray {workers}",
-        "frames": summary.count_planned,
-        "seconds": summary.seconds,
-        "frames_per_s": summary.count_planned / summary.seconds,
+        **_embed_rates(f"ray {workers}", summary),
         "steady_seconds": steady,
         "steady_frames_per_s": report.steady_frames_per_s,
         "startup_seconds": summary.seconds - report.seconds + report.seconds_first_batch,
