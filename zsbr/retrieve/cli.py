@@ -6,7 +6,7 @@ from zsbr import catalog
 from zsbr.config import config_fields
 from zsbr.flags import add_flags
 from zsbr.retrieve.retrieve import RetrieveConfig
-from zsbr.retrieve.tasks import CROPS, NO_DETECTION_RULES
+from zsbr.retrieve.tasks import CROPS, NO_DETECTION_RULES, UNITS
 from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
 
@@ -38,6 +38,29 @@ def register(subparsers, common) -> None:
         choices=NO_DETECTION_RULES,
         help="what an undetected frame means: failure (default) | whole_image (the paper's early variant)",
     )
+    add.add_argument(
+        "--unit",
+        default=None,
+        choices=UNITS,
+        help="what `zsbr retrieve` returns: episode (default) | segment (runs where success holds) | prefix "
+        "(each episode up to its first success)",
+    )
+    add.add_argument(
+        "--smooth-frames",
+        type=int,
+        default=None,
+        help="success holds where the mean margin of this many cached frames around a frame is > 0 (default 1)",
+    )
+    add.add_argument(
+        "--enter-margin", type=float, default=None, help="a segment starts above this smoothed margin (default 0)"
+    )
+    add.add_argument(
+        "--exit-margin",
+        type=float,
+        default=None,
+        help="... and ends below this one (default 0; at most --enter-margin)",
+    )
+    add.add_argument("--min-frames", type=int, default=None, help="shortest segment, in cached frames (default 1)")
     add.add_argument("--replace", action="store_true", help="overwrite a user task of the same name")
     add.set_defaults(func=run_task)
     for name, text in (

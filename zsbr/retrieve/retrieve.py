@@ -1,6 +1,7 @@
 """Retrieve one task over one dataset: embed its prompts, evaluate the sql/ decisions, and
 replace that task's `retrievals` rows for the dataset in one transaction, with the task as it
-decided them (`retrieval_tasks`).
+decided them (`retrieval_tasks`) and, for the units segment and prefix, its `segments` rows
+(sql/curves/task_segments.sql).
 
 Everything a retrieval reads comes from one detector key and one CLIP key: the views carry
 both keys and every query here binds them, so rows of different models never mix.
@@ -8,6 +9,7 @@ both keys and every query here binds them, so rows of different models never mix
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -19,10 +21,16 @@ from zsbr.models.loading import DEVICES, DTYPE_CHOICES
 from zsbr.retrieve.models import CACHE_DTYPE, retrieval_models
 from zsbr.retrieve.prompts import embed_task_prompts
 from zsbr.retrieve.scoring import score_task
-from zsbr.retrieve.tasks import Task, get_task, sync_catalog
+from zsbr.retrieve.tasks import UNITS, Task, get_task, sync_catalog
 from zsbr.storage import db, schemas
 from zsbr.storage.db import insert, transaction
 from zsbr.storage.warehouse import Warehouse, check_identifier
+
+_SEGMENTS = """
+SELECT * FROM task_segments
+WHERE task = $task AND dataset = $dataset AND detector_key = $detector_key AND clip_key = $clip_key
+    AND camera = $camera AND unit = $unit
+"""
 
 _EPISODE_SCORES = """
 SELECT * FROM task_episode_scores
@@ -50,6 +58,12 @@ class RetrieveConfig:
     device: str = option("cpu", choices=DEVICES, help="where the text encoders run")
     camera: str | None = option(None, help="camera to score (default: the task's, else the only one)")
     skip_incomplete: bool = option(False, help="write the episodes the cache can answer when some need crops it lacks")
+    unit: str | None = option(
+        None,
+        choices=UNITS,
+        help="episode | segment | prefix: also write the segments where success holds, or each episode's prefix "
+        "up to its first success (default: the task's unit)",
+    )
 
     def __post_init__(self):
         check_identifier(self.task, "task name")
@@ -73,6 +87,10 @@ class RetrievalSummary:
     count_frames: int
     count_frames_crop_cached: int
     count_prompts_embedded: int
+    unit: str = "episode"
+    rule: str = ""  # how segments were cut (Task.curve_rule), with unit segment or prefix
+    count_segments: int = 0
+    count_segment_episodes: int = 0  # episodes with at least one segment
     tiny_models: list[str] = field(default_factory=list)
     seconds: dict = field(default_factory=dict)  # prompts (text encoders), scores (inner products), sql, write, total
 
@@ -88,6 +106,11 @@ class RetrievalSummary:
             f"  crop coverage {coverage:.1%} of {self.count_frames} scored frames; "
             f"{self.count_prompts_embedded} prompt(s) newly embedded",
         ]
+        if self.unit != "episode":
+            lines.append(
+                f"  {self.count_segments} {self.unit}(s) in {self.count_segment_episodes} episode(s) "
+                f"(table segments; rule {self.rule})"
+            )
         if self.count_skipped:
             lines.append(
                 f"  skipped {self.count_skipped} episode(s) whose chosen box has no cached crop: "
@@ -167,9 +190,18 @@ def decide(con, task: str, dataset: str, detector_key: str, clip_key: str, camer
     return dict(zip(names, values))
 
 
+def decide_segments(con, task: str, dataset: str, detector_key: str, clip_key: str, camera: str, unit: str):
+    """Evaluate task_segments of one unit into the temporary table zsbr_segments (empty for the
+    unit episode) and return (segments, episodes with one)."""
+    params = {"task": task, "dataset": dataset, "detector_key": detector_key, "clip_key": clip_key, "camera": camera}
+    con.execute(f"CREATE OR REPLACE TEMP TABLE zsbr_segments AS {_SEGMENTS}", {**params, "unit": unit})
+    return con.execute("SELECT count(*), count(DISTINCT episode_id) FROM zsbr_segments").fetchall()[0]
+
+
 def write_retrievals(con, task: Task, dataset: str) -> int:
     """Make the task's rows for the dataset equal the complete decisions of zsbr_decisions (`decide`)
-    and record the task that decided them, in one transaction: the old rows go, the new ones come.
+    and its segments those of zsbr_segments (`decide_segments`), and record the task that decided
+    them, in one transaction: the old rows go, the new ones come.
 
     (retrievals has no key index: inserting a million rows through one cost seconds, and the
     replacement of a (task, dataset) whole keeps its rows unique. bench/README.md.)
@@ -192,6 +224,14 @@ def write_retrievals(con, task: Task, dataset: str) -> int:
         con.execute(
             "DELETE FROM retrievals WHERE task = $task AND dataset = $dataset", {"task": task.name, "dataset": dataset}
         )
+        con.execute(
+            "DELETE FROM segments WHERE task = $task AND dataset = $dataset", {"task": task.name, "dataset": dataset}
+        )
+        segment_columns = ", ".join(f'"{name}"' for name in schemas.load("segments").names if name != "computed_at")
+        con.execute(
+            f"INSERT INTO segments BY NAME SELECT {segment_columns}, $now AS computed_at FROM zsbr_segments",
+            {"now": now},
+        )
         columns = ", ".join(f'"{name}"' for name in decided)
         return con.execute(
             f"INSERT INTO retrievals BY NAME SELECT {columns}, $now AS computed_at FROM zsbr_decisions WHERE is_complete",
@@ -209,12 +249,17 @@ def retrieve(con, task: Task, config: RetrieveConfig, detector, clip) -> Retriev
         return clock[-1] - clock[-2]
 
     sync_catalog(con)  # the views read the task's row
+    if config.unit is not None and config.unit != task.unit:
+        task = dataclasses.replace(task, unit=config.unit)  # recorded in retrieval_tasks as it decided
     camera = cached_camera(con, config.dataset, detector.model_key, clip.model_key, config.camera or task.camera)
     count_embedded = embed_task_prompts(con, task, detector, clip)
     seconds = {"prompts": lap()}
     score_task(con, task.name, config.dataset, camera, detector.model_key, clip.model_key)
     seconds["scores"] = lap()
     counts = decide(con, task.name, config.dataset, detector.model_key, clip.model_key, camera)
+    count_segments, count_segment_episodes = decide_segments(
+        con, task.name, config.dataset, detector.model_key, clip.model_key, camera, task.unit
+    )
     seconds["sql"] = lap()
     try:
         if counts["incomplete"] and not config.skip_incomplete:
@@ -226,6 +271,7 @@ def retrieve(con, task: Task, config: RetrieveConfig, detector, clip) -> Retriev
         written = write_retrievals(con, task, config.dataset)
     finally:
         con.execute("DROP TABLE IF EXISTS zsbr_decisions")
+        con.execute("DROP TABLE IF EXISTS zsbr_segments")
     seconds["write"] = lap()
     count_dataset = con.execute(
         "SELECT count(*) FROM episodes WHERE dataset = $dataset", {"dataset": config.dataset}
@@ -244,6 +290,10 @@ def retrieve(con, task: Task, config: RetrieveConfig, detector, clip) -> Retriev
         count_frames=counts["frames"],
         count_frames_crop_cached=counts["frames_crop_cached"],
         count_prompts_embedded=count_embedded,
+        unit=task.unit,
+        rule=f"{task.unit} {task.curve_rule()}",
+        count_segments=count_segments,
+        count_segment_episodes=count_segment_episodes,
         tiny_models=tiny_models(con, [detector.model_key, clip.model_key]),
         seconds={**seconds, "total": time.perf_counter() - clock[0]},
     )

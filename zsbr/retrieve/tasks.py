@@ -3,6 +3,11 @@
 A task's `frame_rule` is a score aggregation (zsbr.frames): its row in the `tasks` table also
 carries it parsed (`aggregate`, `last_n`), which is what the sql/ views read.
 
+What a retrieval returns is the task's `unit`: episodes (the paper's decision), or also the
+segments of each episode where success holds (`segment`) or the prefix up to its first success
+(`prefix`), cut from the task's per-frame success curve (sql/curves/) by `smooth_frames`,
+`enter_margin`, `exit_margin` and `min_frames` (docs/retrieval.md, "Success over time").
+
 Catalog tasks (jobs/tasks.toml) are usable by name without `task add`: every command that reads
 tasks first syncs the catalog into the `tasks` table (origin = catalog). User tasks (origin =
 user) are added and removed with `zsbr task add/remove`; a user task cannot shadow a catalog one.
@@ -11,6 +16,7 @@ user) are added and removed with `zsbr task add/remove`; a user task cannot shad
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, fields
 from datetime import UTC, datetime
 from functools import cached_property
@@ -24,6 +30,7 @@ from zsbr.storage.warehouse import check_identifier
 
 CROPS = ("box", "whole")
 NO_DETECTION_RULES = ("failure", "whole_image")
+UNITS = ("episode", "segment", "prefix")
 ORIGINS = ("catalog", "user")
 
 
@@ -42,6 +49,11 @@ class Task:
     camera: str | None = None  # None: the dataset's only camera
     crop: str = "box"  # box | whole (ablation: CLIP on the whole frame)
     no_detection_rule: str = "failure"  # failure | whole_image (the paper's early variant)
+    unit: str = "episode"  # episode | segment | prefix: what `zsbr retrieve` returns
+    smooth_frames: int = 1  # success holds where the mean margin of this many frames around a frame > 0
+    enter_margin: float = 0.0  # a segment starts where the smoothed margin rises above this
+    exit_margin: float = 0.0  # ... and ends where it falls below this (<= enter_margin: hysteresis)
+    min_frames: int = 1  # shorter runs (in cached frames) are not segments
     origin: str = "user"
 
     def __post_init__(self):
@@ -60,7 +72,22 @@ class Task:
             check_identifier(self.camera, f"task {self.name}: camera")
         _check_choice(self.name, "crop", self.crop, CROPS)
         _check_choice(self.name, "no_detection_rule", self.no_detection_rule, NO_DETECTION_RULES)
+        _check_choice(self.name, "unit", self.unit, UNITS)
         _check_choice(self.name, "origin", self.origin, ORIGINS)
+        for what in ("smooth_frames", "min_frames"):
+            value = getattr(self, what)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ZsbrError(f"task {self.name}: {what} {value!r} is not a frame count >= 1")
+        for what in ("enter_margin", "exit_margin"):
+            value = getattr(self, what)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ZsbrError(f"task {self.name}: {what} {value!r} is not a finite margin")
+            object.__setattr__(self, what, float(value))
+        if self.exit_margin > self.enter_margin:
+            raise ZsbrError(
+                f"task {self.name}: exit_margin {self.exit_margin:g} is above enter_margin {self.enter_margin:g} "
+                "(a segment would end before it starts): give exit_margin <= enter_margin"
+            )
 
     @cached_property
     def aggregation(self) -> ScoreAggregation:
@@ -87,7 +114,15 @@ class Task:
             f"  rules    frame {self.frame_rule}, crop {self.crop}, no detection -> {self.no_detection_rule}"
             f", camera {self.camera or '(the only one)'}"
         )
+        lines.append(f"  unit     {self.unit}; {self.curve_rule()}")
         return "\n".join(lines)
+
+    def curve_rule(self) -> str:
+        """How segments are cut from the success curve, as sql/curves/task_segments.sql spells it."""
+        return (
+            f"smooth_frames={self.smooth_frames} enter_margin={self.enter_margin!r} "
+            f"exit_margin={self.exit_margin!r} min_frames={self.min_frames}"
+        )
 
 
 def _prompt_tuple(task: str, role: str, value) -> tuple[str, ...]:
@@ -219,6 +254,7 @@ def remove_task(con, name: str) -> int:
     with transaction(con):
         removed = con.execute("SELECT count(*) FROM retrievals WHERE task = $name", {"name": name}).fetchall()[0][0]
         con.execute("DELETE FROM retrievals WHERE task = $name", {"name": name})
+        con.execute("DELETE FROM segments WHERE task = $name", {"name": name})
         con.execute("DELETE FROM retrieval_tasks WHERE task = $name", {"name": name})
         con.execute("DELETE FROM tasks WHERE name = $name", {"name": name})
     return removed

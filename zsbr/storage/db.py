@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 
 SQL_DIR = resources.sql_dir()
 # The files of sql/ in load order, each after the objects it reads; the layers run sources ->
-# cache -> scores -> decisions -> metrics (tests/test_sql_files.py checks every file is listed).
+# cache -> scores -> decisions -> curves -> metrics (tests/test_sql_files.py checks every file is listed).
 SQL_FILES = (
     *(f"sources/{table}.sql" for table in SOURCE_TABLES),  # also loaded alone by sources()
     "sources/task_settings.sql",
@@ -57,6 +57,9 @@ SQL_FILES = (
     "scores/task_frame_detections.sql",
     "decisions/task_episode_scores.sql",
     "decisions/task_missing_crops.sql",
+    "curves/task_frame_curves.sql",
+    "curves/task_episode_curves.sql",
+    "curves/task_segments.sql",
     "metrics/task_coverage.sql",
     "metrics/task_retrieval_metrics.sql",
 )

@@ -16,6 +16,8 @@ every format below FORMAT_VERSION has its step). The formats:
   integer frame_id (frame_keys), no primary-key indexes on the cache tables and retrievals, frame_scores.
 - 5: the search tables: vector_indexes (approximate indexes under indexes/), searches and
   search_hits (`zsbr search`).
+- 6: success over time: tasks rows carry their retrieval unit and curve settings (unit,
+  smooth_frames, enter_margin, exit_margin, min_frames), and the segments table.
 
 Every step is frozen code, written for its format: it runs the CREATE TABLE statements of the
 tables as they were at that format (FORMAT_TABLES, from schemas/*.json at the commits above) and
@@ -486,4 +488,50 @@ def _migrate_4_to_5(con, warehouse) -> None:
         con.execute(FORMAT_TABLES[5][table])
 
 
-MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3, 3: _migrate_3_to_4, 4: _migrate_4_to_5}  # from version N to N + 1
+# --- 5 -> 6 ----------------------------------------------------------------------------------
+
+FORMAT_TABLES[6] = {  # schemas/*.json at the commit that made format 6: success over time
+    **FORMAT_TABLES[5],
+    "tasks": _create(
+        "tasks",
+        _TASK_PROMPTS,
+        '"aggregate" VARCHAR NOT NULL, "last_n" INTEGER, "camera" VARCHAR',
+        '"crop" VARCHAR NOT NULL, "no_detection_rule" VARCHAR NOT NULL',
+        '"unit" VARCHAR NOT NULL, "smooth_frames" INTEGER NOT NULL, "enter_margin" DOUBLE NOT NULL',
+        '"exit_margin" DOUBLE NOT NULL, "min_frames" INTEGER NOT NULL, "origin" VARCHAR NOT NULL',
+        '"created_at" TIMESTAMP WITH TIME ZONE NOT NULL',
+        'PRIMARY KEY ("name")',
+    ),
+    "segments": """
+        CREATE TABLE IF NOT EXISTS "segments" (
+            "task" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL,
+            "camera" VARCHAR NOT NULL, "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL,
+            "unit" VARCHAR NOT NULL, "segment_index" INTEGER NOT NULL, "start_step" INTEGER NOT NULL,
+            "end_step" INTEGER NOT NULL, "count_frames" INTEGER NOT NULL, "score" DOUBLE NOT NULL,
+            "rule" VARCHAR NOT NULL, "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL
+        )""",
+}
+
+
+def _migrate_5_to_6(con, warehouse) -> None:
+    """Format 6: tasks gain their unit and curve settings, each stored task the defaults (episode,
+    one frame, margins 0, one frame): a retrieval decides as before. The segments table, empty."""
+    con.execute("ALTER TABLE tasks RENAME TO tasks_format_5")
+    con.execute(FORMAT_TABLES[6]["tasks"])
+    con.execute("""
+        INSERT INTO tasks BY NAME
+        SELECT *, 'episode' AS "unit", 1 AS "smooth_frames", 0.0 AS "enter_margin", 0.0 AS "exit_margin",
+            1 AS "min_frames"
+        FROM tasks_format_5
+    """)
+    con.execute("DROP TABLE tasks_format_5")
+    con.execute(FORMAT_TABLES[6]["segments"])
+
+
+MIGRATIONS = {
+    1: _migrate_1_to_2,
+    2: _migrate_2_to_3,
+    3: _migrate_3_to_4,
+    4: _migrate_4_to_5,
+    5: _migrate_5_to_6,
+}  # from version N to N + 1
