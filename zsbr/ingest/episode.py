@@ -39,7 +39,7 @@ class FrameBlock:
 @dataclass
 class Episode:
     source_episode: str  # the name inside the source: demo_12, train[41]
-    steps: dict[str, np.ndarray]  # action (T, D) and optional reward/done/is_terminal/state/obs_*/action_*
+    steps: dict[str, np.ndarray]  # action (T, D); optional reward/done/is_terminal/state/obs_*/action_*/stage_*
     fields: dict = field(default_factory=dict)  # episodes columns the source knows (instruction, ...)
     frames: list[FrameBlock] = field(default_factory=list)
     episode_id: str = ""  # the key in the warehouse (before any --episode-prefix); default source_episode
@@ -80,6 +80,8 @@ def steps_table(dataset: str, episode_id: str, episode: Episode) -> pa.Table:
     for name in sorted(episode.steps):
         if name.startswith(("obs_", "action_")):
             columns[name] = float_lists(episode.steps[name])
+        elif name.startswith("stage_"):  # the simulator's stage of the task at the step: (T,) bool
+            columns[name] = pa.array(np.asarray(episode.steps[name]).reshape(n).astype(np.bool_))
     return pa.table(columns)
 
 

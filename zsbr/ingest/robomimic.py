@@ -1,5 +1,8 @@
 """Read robomimic HDF5 (processed, with obs/) and raw robosuite demo.hdf5 files, demo by demo.
 
+A demo's `stages/<name>` (bool over steps, what `zsbr generate` records: zsbr/sim/stages.py)
+becomes the steps column `stage_<name>`; files without `stages/` have no such columns.
+
 Only one demo's arrays are in memory at a time, so a multi-GB file streams in bounded memory.
 """
 
@@ -67,7 +70,7 @@ def _read_demo(group: h5py.Group) -> tuple[dict[str, np.ndarray], dict]:
     """The datasets of a demo that ingest reads, by their path in it, and its attributes (h5py
     reads only: one demo's arrays in memory)."""
     names = [name for name in STEP_DATASETS if name in group]
-    for sub in ("obs", "frames"):
+    for sub in ("obs", "frames", "stages"):
         names += [f"{sub}/{key}" for key in group[sub]] if isinstance(group.get(sub), h5py.Group) else []
     arrays = {name: group[name][()] for name in names if isinstance(group[name], h5py.Dataset)}
     return arrays, dict(group.attrs)
@@ -165,6 +168,12 @@ class RobomimicSource:
                 steps[f"obs_{key}"] = values
             else:
                 self._skip(f"obs/{key} {values.shape} {values.dtype}: neither an image nor low-dimensional")
+        for key in sorted(name.removeprefix("stages/") for name in arrays if name.startswith("stages/")):
+            values = read(f"stages/{key}")
+            if values.ndim == 1 and (values.dtype == np.bool_ or np.isin(values, (0, 1)).all()):
+                steps[f"stage_{key}"] = values.astype(bool)
+            else:
+                self._skip(f"stages/{key} {values.shape} {values.dtype}: not one bool per step")
         frames.extend(self._rendered_frames(where, arrays, n))
         return Episode(source_episode=demo, steps=steps, frames=frames, fields=self._fields(demo, attrs, steps))
 

@@ -1,9 +1,11 @@
 """Run one scripted episode in the simulator and record it the way robomimic stores a demo.
 
 Recording convention (robomimic's): `states[t]` and `obs[t]` are before `actions[t]`,
-`next_obs[t]` and `rewards[t]` after it. After the policy finishes, the arm idles (gripper open)
-until the success check has not changed for `SETTLE_STEPS` steps, so the last stored state
-already shows the outcome: the check at `states[-1]` equals the label `rewards[-1]`.
+`next_obs[t]` and `rewards[t]` after it; `stages[name][t]` (zsbr/sim/stages.py, the task's
+stages as the simulator reports them) describes `states[t]` too. After the policy finishes,
+the arm idles (gripper open) until the success check has not changed for `SETTLE_STEPS` steps,
+so the last stored state already shows the outcome: the check at `states[-1]` equals the label
+`rewards[-1]`, and so does the success stage at the last step.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 from zsbr.sim.envs import SimTask
 from zsbr.sim.policies import make_policy
 from zsbr.sim.render import camera_image
+from zsbr.sim.stages import task_stages
 
 IDLE_ACTION = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
 SETTLE_STEPS = 10
@@ -37,6 +40,7 @@ class Episode:
     dones: np.ndarray
     obs: dict[str, np.ndarray] = field(repr=False)
     next_obs: dict[str, np.ndarray] = field(repr=False)
+    stages: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # name -> (T,) bool, of states[t]
     settled: bool = True
     seconds: float = 0.0
 
@@ -85,7 +89,8 @@ def run_episode(
     obs = observe(env, cameras, camera_size)
     model_file = env.sim.model.get_xml()
     policy = make_policy(task, env, intent_success, np.random.default_rng(policy_seed), noise)
-    states, actions, rewards, observations, next_observations = [], [], [], [], []
+    measure = task_stages(task.name)
+    states, actions, rewards, observations, next_observations, stages = [], [], [], [], [], []
     idle = 0
     while True:
         action = policy.act()
@@ -93,6 +98,7 @@ def run_episode(
             action = IDLE_ACTION
             idle += 1
         states.append(env.sim.get_state().flatten())
+        stages.append(measure(env))  # the state is forwarded: by observe() of the previous step
         env.step(action)
         next_obs = observe(env, cameras, camera_size)
         actions.append(action)
@@ -118,6 +124,7 @@ def run_episode(
         dones=dones,
         obs={key: np.stack([o[key] for o in observations]) for key in observations[0]},
         next_obs={key: np.stack([o[key] for o in next_observations]) for key in next_observations[0]},
+        stages={name: np.array([s[name] for s in stages], dtype=bool) for name in measure.names},
         settled=settled,
         seconds=time.perf_counter() - started,
     )

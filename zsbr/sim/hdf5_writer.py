@@ -2,8 +2,9 @@
 
 Layout (robomimic's): data.attrs env_args (JSON) and total; data/demo_<i> with attrs
 num_samples, model_file, target (1 success / 0 failure, the simulator's check) and task (the
-zsbr task name), datasets states, actions, rewards, dones, obs/<key>, next_obs/<key>;
-mask/<key> = byte strings of demo names for success, failure, train, valid.
+zsbr task name), datasets states, actions, rewards, dones, obs/<key>, next_obs/<key>, and
+stages/<name> (bool, num_samples: the task's stages as the simulator reports them at states[t],
+zsbr/sim/stages.py); mask/<key> = byte strings of demo names for success, failure, train, valid.
 """
 
 from __future__ import annotations
@@ -66,6 +67,8 @@ class RobomimicWriter:
         for prefix, obs in (("obs", episode.obs), ("next_obs", episode.next_obs)):
             for key, values in obs.items():
                 group.create_dataset(f"{prefix}/{key}", data=values)
+        for stage, values in episode.stages.items():
+            group.create_dataset(f"stages/{stage}", data=np.asarray(values, dtype=bool))
         self.labels[name] = episode.success
 
     def __exit__(self, exc_type, exc, tb) -> bool:

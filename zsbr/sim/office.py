@@ -72,13 +72,21 @@ class ZsbrOffice(Lift):
         super()._setup_references()
         self.tray_body_id = self.sim.model.body_name2id(self.tray.root_body)
 
-    def box_in_tray(self) -> bool:
+    def box_in_tray_frame(self) -> np.ndarray:
+        """The box's centre in the tray's frame (origin at the tray's centre, half-way up its walls)."""
         box = self.sim.data.body_xpos[self.cube_body_id]
         tray = self.sim.data.body_xpos[self.tray_body_id]
         rotation = self.sim.data.body_xmat[self.tray_body_id].reshape(3, 3)
-        local = rotation.T @ (box - tray)
-        inner = TRAY_SIZE[0] / 2 - TRAY_WALL
-        return bool(np.all(np.abs(local[:2]) < inner) and local[2] < TRAY_SIZE[2] / 2)
+        return rotation.T @ (box - tray)
+
+    @staticmethod
+    def tray_inner_half() -> float:
+        """Half the width of the tray's inside (within its walls)."""
+        return TRAY_SIZE[0] / 2 - TRAY_WALL
+
+    def box_in_tray(self) -> bool:
+        local = self.box_in_tray_frame()
+        return bool(np.all(np.abs(local[:2]) < self.tray_inner_half()) and local[2] < TRAY_SIZE[2] / 2)
 
     def _check_success(self):
         box = self.sim.data.body_xpos[self.cube_body_id]

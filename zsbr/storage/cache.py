@@ -42,6 +42,7 @@ def row_schema(table: str) -> TableSchema:
         key=stored.key,
         columns=(*columns, (vectors.VECTOR_COLUMN[table], pa.list_(pa.float32()), False)),
         extra_prefixes=stored.extra_prefixes,
+        extra_types=stored.extra_types,
         storage="mapper",
         key_index=False,
     )

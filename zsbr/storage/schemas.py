@@ -50,6 +50,11 @@ class TableSchema:
     extra_prefixes: tuple[str, ...]
     storage: str  # parquet (ingested sources) | duckdb (derived tables in zsbr.duckdb)
     key_index: bool = True  # duckdb tables: the key is a PRIMARY KEY (false: unique by the writer, not indexed)
+    extra_types: tuple[tuple[str, pa.DataType], ...] = ()  # prefix -> the type its extra columns are cast to
+
+    def extra_type(self, name: str) -> pa.DataType | None:
+        """The declared type of extra column `name` (by its prefix), or None where none is declared."""
+        return next((typ for prefix, typ in self.extra_types if name.startswith(prefix)), None)
 
     @property
     def names(self) -> list[str]:
@@ -60,7 +65,8 @@ class TableSchema:
         return pa.schema([pa.field(n, t, nullable=null) for n, t, null in self.columns])
 
     def conform(self, table: pa.Table) -> pa.Table:
-        """Cast `table` to the contract: declared columns first, in order, then allowed extras.
+        """Cast `table` to the contract: declared columns first, in order, then allowed extras
+        (cast to their prefix's type where the contract declares one).
 
         Raises ZsbrError naming the column when a column is missing, has nulls where the contract
         forbids them, cannot be cast, or is an extra column without an allowed prefix.
@@ -81,17 +87,20 @@ class TableSchema:
             column = table.column(name)
             if not nullable and column.null_count:
                 raise ZsbrError(f"{self.table}.{name}: {column.null_count} null value(s) in a NOT NULL column")
-            try:
-                column = column.cast(typ)
-            except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
-                raise ZsbrError(f"{self.table}.{name}: cannot cast {column.type} to {typ}: {exc}") from exc
-            arrays.append(column)
+            arrays.append(self._cast(name, column, typ))
             fields.append(pa.field(name, typ, nullable=nullable))
         for name in extras:
-            arrays.append(table.column(name))
-            fields.append(table.schema.field(name))
+            typ = self.extra_type(name)
+            arrays.append(table.column(name) if typ is None else self._cast(name, table.column(name), typ))
+            fields.append(table.schema.field(name) if typ is None else pa.field(name, typ))
         metadata = {b"zsbr_table": self.table.encode(), b"zsbr_schema_version": str(self.version).encode()}
         return pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata=metadata))
+
+    def _cast(self, name: str, column: pa.ChunkedArray, typ: pa.DataType) -> pa.ChunkedArray:
+        try:
+            return column.cast(typ)
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
+            raise ZsbrError(f"{self.table}.{name}: cannot cast {column.type} to {typ}: {exc}") from exc
 
 
 @functools.cache
@@ -100,13 +109,18 @@ def load(table: str) -> TableSchema:
     if not path.is_file():
         raise ZsbrError(f"no table contract {path}")
     spec = json.loads(path.read_text())
+    extra = spec.get("extra_columns", {})
+    undeclared = sorted(set(extra.get("types", {})) - set(extra.get("prefixes", [])))
+    if undeclared:
+        raise ValueError(f"{path}: extra_columns.types names prefixes {undeclared} that are not in its prefixes")
     return TableSchema(
         table=spec["table"],
         version=int(spec["version"]),
         grain=spec["grain"],
         key=tuple(spec["key"]),
         columns=tuple((c["name"], arrow_type(c["type"]), bool(c["nullable"])) for c in spec["columns"]),
-        extra_prefixes=tuple(spec.get("extra_columns", {}).get("prefixes", [])),
+        extra_prefixes=tuple(extra.get("prefixes", [])),
         storage=spec["storage"],
         key_index=bool(spec.get("key_index", True)),
+        extra_types=tuple((prefix, arrow_type(typ)) for prefix, typ in extra.get("types", {}).items()),
     )
