@@ -40,9 +40,17 @@ def catalog_tasks(path: Path = CATALOG_PATH) -> dict[str, dict]:
     return {name: _with_defaults(task, spec) for name, task in spec.get("tasks", {}).items()}
 
 
+def catalog_sequences(path: Path = CATALOG_PATH) -> dict[str, dict]:
+    """Each catalog sub-goal sequence (`[sequences.NAME]`) as written."""
+    return dict(load(path).get("sequences", {}))
+
+
 def detection_prompts_for_ranking(path: Path = CATALOG_PATH) -> list[str]:
-    """Every catalog detection prompt plus the generic ones, deduplicated in order."""
+    """Every catalog detection prompt that is not a generic one, in order, then the generic ones.
+
+    The order is part of the ranking an embed records (zsbr.embed.runs.Ranking): a new catalog
+    task whose detection prompt is already here (a generic one included) leaves it unchanged."""
     spec = load(path)
+    generic = list(dict.fromkeys(spec.get("embed", {}).get("generic_detection_prompts", [])))
     prompts = [prompt for task in spec.get("tasks", {}).values() for prompt in _with_defaults(task, spec)["detect"]]
-    prompts.extend(spec.get("embed", {}).get("generic_detection_prompts", []))
-    return list(dict.fromkeys(prompts))
+    return [*dict.fromkeys(p for p in prompts if p not in generic), *generic]

@@ -34,6 +34,7 @@ COMMANDS = {
     "evaluate": "zsbr.evaluate.cli",
     "compare": "zsbr.evaluate.cli",
     "task": "zsbr.retrieve.cli",
+    "sequence": "zsbr.retrieve.cli",
     "retrieve": "zsbr.retrieve.cli",
     "report": "zsbr.retrieve.cli",
     "search": "zsbr.search.cli",

@@ -182,7 +182,8 @@ WHOLE_FRAME = ("frame_sim_success", "frame_sim_failure", "frame_margin")  # a bo
 
 def write_scores(con, task: Task, episodes: dict[str, list[tuple]]) -> None:
     """Frame scores as zsbr.retrieve.scoring writes them, for a dataset `hand`: per episode, per
-    step (logit, crop_margin) in step order; crop_margin None = the crop is not cached."""
+    step (logit, crop_margin) in step order; crop_margin None = the crop is not cached. Tasks
+    written over the same episodes share their frames."""
     add_task(con, task)
     keys, scores = [], []
     now = datetime.now(UTC)
@@ -210,7 +211,7 @@ def write_scores(con, task: Task, episodes: dict[str, list[tuple]]) -> None:
                     "computed_at": now,
                 }
             )
-    insert(con, "frame_keys", keys)
+    insert(con, "frame_keys", keys, "ON CONFLICT DO NOTHING")
     insert(con, "frame_scores", scores)
 
 

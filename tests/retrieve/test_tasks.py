@@ -25,9 +25,14 @@ def task(**overrides) -> Task:
     return Task(**{**spec, **overrides})
 
 
-def test_catalog_ships_the_papers_three_tasks():
+PAPER_TASKS = ["can_pick", "nut_assembly", "office"]
+SUBGOAL_TASKS = ["can_pick_above_bin", "can_pick_grasped", "nut_assembly_grasped", "nut_assembly_over_peg"]
+SUBGOAL_TASKS += ["office_above_tray", "office_grasped"]
+
+
+def test_catalog_ships_the_papers_three_tasks_and_their_subgoals():
     tasks = catalog_tasks()
-    assert set(tasks) == {"can_pick", "nut_assembly", "office"}
+    assert set(tasks) == {*PAPER_TASKS, *SUBGOAL_TASKS}
     nut = tasks["nut_assembly"]
     assert (nut.detect_prompts, nut.success_prompts, nut.failure_prompts) == (
         ("wooden peg",),
@@ -66,7 +71,7 @@ def test_prompt_lists_are_deduplicated_and_frame_rules_parse():
 def test_catalog_tasks_are_usable_without_add(warehouse):
     con = db.connect(warehouse)
     assert get_task(con, "office").success_prompts == ("a blue object in the white tray",)
-    assert [t.name for t in list_tasks(con) if t.origin == "catalog"] == ["can_pick", "nut_assembly", "office"]
+    assert [t.name for t in list_tasks(con) if t.origin == "catalog"] == sorted([*PAPER_TASKS, *SUBGOAL_TASKS])
 
 
 def test_add_replace_and_remove_user_tasks(warehouse):

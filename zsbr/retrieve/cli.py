@@ -1,9 +1,11 @@
-"""`zsbr task add|list|show|remove`, `zsbr retrieve TASK --dataset D`, `zsbr report TASK --dataset D`."""
+"""`zsbr task add|list|show|remove`, `zsbr sequence add|list|show|remove`, `zsbr retrieve TASK
+--dataset D` (or a sequence), `zsbr report TASK --dataset D`."""
 
 from __future__ import annotations
 
 from zsbr import catalog
 from zsbr.config import config_fields
+from zsbr.errors import ZsbrError
 from zsbr.flags import add_flags
 from zsbr.retrieve.retrieve import RetrieveConfig
 from zsbr.retrieve.tasks import CROPS, NO_DETECTION_RULES, UNITS
@@ -73,7 +75,30 @@ def register(subparsers, common) -> None:
             parser.add_argument("name")
         parser.set_defaults(func=run_task)
 
-    retrieve = subparsers.add_parser("retrieve", parents=[common], help="retrieve a task's successful episodes")
+    sequence = subparsers.add_parser(
+        "sequence", parents=[common], help="manage sub-goal sequences (ordered tasks, aligned over each episode)"
+    )
+    steps = sequence.add_subparsers(dest="action", required=True, metavar="ACTION")
+    add_sequence = steps.add_parser("add", parents=[common], help="add a user sequence")
+    add_sequence.add_argument("name")
+    add_sequence.add_argument(
+        "--subgoal", action="append", required=True, help="a sub-goal's task, in order (repeat: two or more)"
+    )
+    add_sequence.add_argument("--replace", action="store_true", help="overwrite a user sequence of the same name")
+    add_sequence.set_defaults(func=run_sequence)
+    for name, text in (
+        ("list", "list catalog and user sequences"),
+        ("show", "show one sequence and its sub-goals"),
+        ("remove", "remove a user sequence and its spans"),
+    ):
+        parser = steps.add_parser(name, parents=[common], help=text)
+        if name != "list":
+            parser.add_argument("name")
+        parser.set_defaults(func=run_sequence)
+
+    retrieve = subparsers.add_parser(
+        "retrieve", parents=[common], help="retrieve a task's successful episodes (or a sequence's sub-goal spans)"
+    )
     add_flags(retrieve, RetrieveConfig)
     retrieve.add_argument("--metrics", action="store_true", help="print accuracy, precision, recall, F1")
     retrieve.set_defaults(func=run_retrieve)
@@ -121,12 +146,45 @@ def run_task(args) -> int:
     return 0
 
 
+def run_sequence(args) -> int:
+    from zsbr.retrieve import sequences
+
+    con = db.connect(Warehouse(args.warehouse), read_only=args.action in ("list", "show"))
+    try:
+        if args.action == "add":
+            sequence = sequences.Sequence(args.name, tuple(args.subgoal))
+            sequences.add_sequence(con, sequence, replace=args.replace)
+            print(f"added sequence {sequence.describe()}")
+        elif args.action == "list":
+            for sequence in sequences.list_sequences(con):
+                print(sequence.describe())
+        elif args.action == "show":
+            sequence = sequences.find_sequence(con, args.name)
+            if sequence is None:
+                raise ZsbrError(f"no sequence {args.name!r} (`zsbr sequence list` shows them)")
+            print(sequence.describe())
+            for position, task in enumerate(sequences.subgoal_tasks(con, sequence), 1):
+                print(f"{position}. " + task.describe().replace("\n", "\n   "))
+        else:
+            removed = sequences.remove_sequence(con, args.name)
+            print(f"removed sequence {args.name} and its {removed} span row(s)")
+    finally:
+        con.close()
+    return 0
+
+
 def run_retrieve(args) -> int:
     from zsbr.retrieve.metrics import format_metrics, retrieval_metrics
     from zsbr.retrieve.retrieve import run_retrieval
+    from zsbr.retrieve.sequences import find_sequence, retrieve_sequence
 
     config = RetrieveConfig(**config_fields(RetrieveConfig, args))
     warehouse = Warehouse(args.warehouse)
+    with db.read(warehouse) as con:
+        sequence = find_sequence(con, config.task)
+    if sequence is not None:
+        print(retrieve_sequence(warehouse, sequence, config))
+        return 0
     print(run_retrieval(warehouse, config))
     if args.metrics:
         with db.read(warehouse) as con:
@@ -135,7 +193,6 @@ def run_retrieve(args) -> int:
 
 
 def run_report(args) -> int:
-    from zsbr.errors import ZsbrError
     from zsbr.retrieve.report import write_report
 
     if (args.search is None) == (args.task is None) or (args.task is not None) != (args.dataset is not None):

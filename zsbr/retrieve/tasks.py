@@ -243,6 +243,9 @@ def add_task(con, task: Task, replace: bool = False) -> None:
         raise ZsbrError(f"task {task.name!r} is a catalog task (jobs/tasks.toml): choose another name")
     if existing and not replace:
         raise ZsbrError(f"task {task.name!r} exists: pass --replace to overwrite it")
+    stored = con.execute("SELECT count(*) FROM sequences WHERE name = $name", {"name": task.name}).fetchall()[0][0]
+    if stored or task.name in catalog.catalog_sequences():
+        raise ZsbrError(f"{task.name!r} is a sub-goal sequence's name: choose another name for the task")
     _write(con, [task])
 
 

@@ -60,6 +60,7 @@ SQL_FILES = (
     "curves/task_frame_curves.sql",
     "curves/task_episode_curves.sql",
     "curves/task_segments.sql",
+    "curves/sequence_progress.sql",
     "metrics/task_coverage.sql",
     "metrics/task_retrieval_metrics.sql",
 )

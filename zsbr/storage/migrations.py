@@ -17,7 +17,8 @@ every format below FORMAT_VERSION has its step). The formats:
 - 5: the search tables: vector_indexes (approximate indexes under indexes/), searches and
   search_hits (`zsbr search`).
 - 6: success over time: tasks rows carry their retrieval unit and curve settings (unit,
-  smooth_frames, enter_margin, exit_margin, min_frames), and the segments table.
+  smooth_frames, enter_margin, exit_margin, min_frames); the segments table; sub-goal sequences
+  (sequences) and their aligned spans (subgoal_spans).
 
 Every step is frozen code, written for its format: it runs the CREATE TABLE statements of the
 tables as they were at that format (FORMAT_TABLES, from schemas/*.json at the commits above) and
@@ -510,12 +511,26 @@ FORMAT_TABLES[6] = {  # schemas/*.json at the commit that made format 6: success
             "end_step" INTEGER NOT NULL, "count_frames" INTEGER NOT NULL, "score" DOUBLE NOT NULL,
             "rule" VARCHAR NOT NULL, "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL
         )""",
+    "sequences": """
+        CREATE TABLE IF NOT EXISTS "sequences" (
+            "name" VARCHAR NOT NULL, "subgoals" VARCHAR[] NOT NULL, "created_at" TIMESTAMP WITH TIME ZONE NOT NULL,
+            PRIMARY KEY ("name")
+        )""",
+    "subgoal_spans": """
+        CREATE TABLE IF NOT EXISTS "subgoal_spans" (
+            "sequence" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "episode_id" VARCHAR NOT NULL,
+            "camera" VARCHAR NOT NULL, "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL,
+            "position" INTEGER NOT NULL, "subgoal" VARCHAR NOT NULL, "start_step" INTEGER, "end_step" INTEGER,
+            "count_frames" INTEGER NOT NULL, "count_holding" INTEGER NOT NULL, "reached" BOOLEAN NOT NULL,
+            "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL
+        )""",
 }
 
 
 def _migrate_5_to_6(con, warehouse) -> None:
     """Format 6: tasks gain their unit and curve settings, each stored task the defaults (episode,
-    one frame, margins 0, one frame): a retrieval decides as before. The segments table, empty."""
+    one frame, margins 0, one frame): a retrieval decides as before. The segments, sequences and
+    subgoal_spans tables, empty."""
     con.execute("ALTER TABLE tasks RENAME TO tasks_format_5")
     con.execute(FORMAT_TABLES[6]["tasks"])
     con.execute("""
@@ -525,7 +540,8 @@ def _migrate_5_to_6(con, warehouse) -> None:
         FROM tasks_format_5
     """)
     con.execute("DROP TABLE tasks_format_5")
-    con.execute(FORMAT_TABLES[6]["segments"])
+    for table in ("segments", "sequences", "subgoal_spans"):
+        con.execute(FORMAT_TABLES[6][table])
 
 
 MIGRATIONS = {
