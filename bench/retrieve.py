@@ -84,13 +84,17 @@ def chunk_arrays(seed: int, start: int, m: int) -> dict:
     }
 
 
-def chunk_rows(arrays: dict, start: int, m: int, detector_key: str, clip_key: str) -> dict[str, pa.Table]:
-    """The cache rows of one chunk, as the embed's mapper hands them over (storage.cache.row_schema)."""
-    episodes = [f"ep_{i:07d}" for i in range(start, start + m)]
+def chunk_rows(
+    arrays: dict, start: int, m: int, detector_key: str, clip_key: str, frames_per_episode: int = 1
+) -> dict[str, pa.Table]:
+    """The cache rows of one chunk, as the embed's mapper hands them over (storage.cache.row_schema).
+    Frame i is step i % k of episode i // k (k = frames_per_episode; one frame: step 49)."""
+    index = np.arange(start, start + m)
+    k = frames_per_episode
     frame_key = {
         "dataset": [DATASET] * m,
-        "episode_id": episodes,
-        "step_index": np.full(m, 49, np.int32),
+        "episode_id": [f"ep_{i:07d}" for i in index // k],
+        "step_index": np.full(m, 49, np.int32) if k == 1 else (index % k).astype(np.int32),
         "camera": [CAMERA] * m,
     }
     per_box = {
@@ -142,11 +146,18 @@ def commit(warehouse: Warehouse, tables: dict[str, pa.Table], vector_dtype: str)
 
 
 def build_cache(
-    warehouse: Warehouse, n: int, detector_key: str, clip_key: str, vector_dtype: str, seed: int = 0
+    warehouse: Warehouse,
+    n: int,
+    detector_key: str,
+    clip_key: str,
+    vector_dtype: str,
+    seed: int = 0,
+    frames_per_episode: int = 1,
 ) -> None:
     for start in range(0, n, CHUNK):
         m = min(CHUNK, n - start)
-        commit(warehouse, chunk_rows(chunk_arrays(seed, start, m), start, m, detector_key, clip_key), vector_dtype)
+        rows = chunk_rows(chunk_arrays(seed, start, m), start, m, detector_key, clip_key, frames_per_episode)
+        commit(warehouse, rows, vector_dtype)
     with db.write(warehouse) as con:
         con.execute("CHECKPOINT")
 

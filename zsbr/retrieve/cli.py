@@ -101,6 +101,12 @@ def register(subparsers, common) -> None:
     )
     add_flags(retrieve, RetrieveConfig)
     retrieve.add_argument("--metrics", action="store_true", help="print accuracy, precision, recall, F1")
+    retrieve.add_argument(
+        "--truth",
+        metavar="COLUMN[,COLUMN...]",
+        help="boolean steps column(s) with per-step truth (e.g. the simulator's stage_in_bin): print how the "
+        "success curve and segments agree with it (a sequence: one column per sub-goal, in order)",
+    )
     retrieve.set_defaults(func=run_retrieve)
 
     report = subparsers.add_parser(
@@ -177,17 +183,22 @@ def run_retrieve(args) -> int:
     from zsbr.retrieve.metrics import format_metrics, retrieval_metrics
     from zsbr.retrieve.retrieve import run_retrieval
     from zsbr.retrieve.sequences import find_sequence, retrieve_sequence
+    from zsbr.retrieve.truth import curve_metrics, format_truth_metrics, sequence_metrics, truth_columns
 
     config = RetrieveConfig(**config_fields(RetrieveConfig, args))
     warehouse = Warehouse(args.warehouse)
-    with db.read(warehouse) as con:
+    with db.read(warehouse) as con:  # a bad --truth ends here, before any work
         sequence = find_sequence(con, config.task)
-    if sequence is not None:
-        print(retrieve_sequence(warehouse, sequence, config))
-        return 0
-    print(run_retrieval(warehouse, config))
-    if args.metrics:
-        with db.read(warehouse) as con:
+        expected = f"sequence {sequence.name}'s sub-goals" if sequence else f"task {config.task}"
+        count = len(sequence.subgoals) if sequence else 1
+        columns = truth_columns(con, config.dataset, args.truth, count, expected) if args.truth else []
+    print(retrieve_sequence(warehouse, sequence, config) if sequence else run_retrieval(warehouse, config))
+    with db.read(warehouse) as con:
+        if columns and sequence:
+            print(format_truth_metrics(sequence_metrics(con, sequence, config.dataset, columns)))
+        elif columns:
+            print(format_truth_metrics(curve_metrics(con, config.task, config.dataset, columns[0])))
+        if args.metrics and not sequence:
             print(format_metrics(retrieval_metrics(con, config.task, config.dataset)))
     return 0
 
