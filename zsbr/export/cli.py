@@ -22,7 +22,7 @@ def register(subparsers, common) -> None:
         help=f"{' | '.join(FORMATS)}, then the file to write (none with --in-place): robomimic, the source HDF5 "
         "+ mask/zsbr_<task>; episodes, .json or .csv; parquet",
     )
-    add_flags(parser, ExportConfig, ("source", "in_place"))
+    add_flags(parser, ExportConfig, ("source", "in_place", "unit"))
     parser.set_defaults(func=run)
 
 

@@ -11,6 +11,8 @@ from zsbr.storage.warehouse import check_identifier
 
 FORMATS = ("robomimic", "episodes", "parquet")
 EPISODES_SUFFIXES = (".json", ".csv")
+UNITS = ("episode", "segment", "prefix")  # what is exported: whole episodes, or the task's segments rows
+MASK_SUFFIXES = {"episode": "", "segment": "_segments", "prefix": "_prefixes"}
 
 
 @dataclass(frozen=True)
@@ -23,6 +25,13 @@ class ExportConfig:
         None, metavar="FILE", help="robomimic: the source HDF5 where it is now (moved, or one of several sources)"
     )
     in_place: bool = option(False, help="robomimic: add the masks to the source file itself")
+    unit: str = option(
+        "episode",
+        choices=UNITS,
+        help="episode (default): the retrieval's episodes; segment | prefix: the task's segments rows of that "
+        "unit (`zsbr retrieve TASK --dataset D --unit segment`): robomimic, a copy cut to one demo per segment; "
+        "episodes, LeRobot keep ranges; parquet, one row per segment",
+    )
 
     def __post_init__(self):
         check_identifier(self.task, "task name")
@@ -40,8 +49,16 @@ class ExportConfig:
             raise ZsbrError(f"--to episodes writes .json or .csv, not {self.out}")
         if self.out and Path(self.out).is_dir():
             raise ZsbrError(f"{self.out} is a directory: name the file to write")
+        if self.unit not in UNITS:
+            raise ZsbrError(f"--unit {self.unit!r}: expected one of {', '.join(UNITS)}")
+        if self.in_place and self.unit != "episode":
+            raise ZsbrError(
+                f"--unit {self.unit} writes a new file of cut demos, never into the source: leave out --in-place "
+                "and name the output file"
+            )
 
     @property
     def mask_key(self) -> str:
-        """robomimic filter key of the retrieved demos; `<mask_key>_failure` holds the rest."""
-        return f"zsbr_{self.task}"
+        """robomimic filter key of the retrieved demos (`<mask_key>_failure` holds the rest), or with
+        --unit segment|prefix of every cut demo: `zsbr_<task>_segments`, `zsbr_<task>_prefixes`."""
+        return f"zsbr_{self.task}{MASK_SUFFIXES[self.unit]}"

@@ -9,6 +9,15 @@ warning, task_note), then
 - `sources`: per ingested source, its retrieved ids and (LeRobot) indices;
 - `episodes`: every scored episode with its margin, detected, retrieved and success_label.
 CSV: one row per scored episode, the models, prompts and is_tiny_random repeated on every row.
+
+With --unit segment|prefix, LeRobot keep ranges instead (format zsbr-segments): the provenance
+(plus unit, segment_rules, count_segments, frame_range), then
+- `episode_index`: the LeRobot episode indices with a segment, where the dataset is one LeRobot
+  source (else null);
+- `sources`: per ingested source, its format, fps and (LeRobot) indices with a segment;
+- `segments`: one record per segment (SEGMENT_FIELDS): its episode, episode_index, steps
+  (inclusive) and the half-open from/to frame index and timestamps (zsbr/export/segments.py).
+CSV: one row per segment, the provenance columns repeated on every row.
 """
 
 from __future__ import annotations
@@ -32,10 +41,26 @@ RECORD_FIELDS = (
     "retrieved",
     "success_label",
 )
-CSV_FIELDS = (
-    "dataset",
-    "task",
-    *RECORD_FIELDS,
+SEGMENT_FIELDS = (
+    "episode_id",
+    "episode_index",
+    "source_id",
+    "source_format",
+    "source_episode",
+    "unit",
+    "segment_index",
+    "start_step",
+    "end_step",
+    "from_frame_index",
+    "to_frame_index",
+    "from_timestamp",
+    "to_timestamp",
+    "count_frames",
+    "score",
+    "episode_retrieved",
+)
+SEGMENTS_FORMAT = "zsbr-segments"
+PROVENANCE_FIELDS = (
     "detector_key",
     "detector",
     "clip_key",
@@ -45,10 +70,14 @@ CSV_FIELDS = (
     "failure_prompts",
     "is_tiny_random",
 )
+CSV_FIELDS = ("dataset", "task", *RECORD_FIELDS, *PROVENANCE_FIELDS)
+SEGMENT_CSV_FIELDS = ("dataset", "task", *SEGMENT_FIELDS, *PROVENANCE_FIELDS)
 
 
 def write_episodes(export: RetrievalExport, target: Path) -> list[str]:
     """Write the JSON or CSV file atomically; returns lines for the summary."""
+    if export.segments is not None:
+        return write_keep_ranges(export, target)
     records = episode_records(export)
     with atomic_output(target) as tmp:
         if target.suffix.lower() == ".csv":
@@ -97,7 +126,41 @@ def episodes_document(export: RetrievalExport, records: list[dict]) -> dict:
     }
 
 
-def write_csv(path: Path, export: RetrievalExport, records: list[dict]) -> None:
+def write_keep_ranges(export: RetrievalExport, target: Path) -> list[str]:
+    """--unit segment|prefix: one record per segment, as JSON or CSV (by the suffix)."""
+    records = export.segments.select(SEGMENT_FIELDS).to_pylist()
+    with atomic_output(target) as tmp:
+        if target.suffix.lower() == ".csv":
+            write_csv(tmp, export, records, SEGMENT_CSV_FIELDS)
+        else:
+            tmp.write_text(json.dumps(keep_ranges_document(export, records), indent=1) + "\n")
+    episodes = len({r["episode_id"] for r in records})
+    return [f"  {len(records)} {export.unit}(s) in {episodes} episode(s): frame ranges [from, to), half-open"]
+
+
+def keep_ranges_document(export: RetrievalExport, records: list[dict]) -> dict:
+    segments = export.segments.select(["source_id", "source_uri", "source_format", "fps"]).to_pylist()
+    sources = {}
+    for row in segments:
+        sources.setdefault(row["source_id"], {**row, "episode_index": []})
+    for source in sources.values():
+        if source["source_format"] == "lerobot":
+            chosen = {r["episode_index"] for r in records if r["source_id"] == source["source_id"]}
+            source["episode_index"] = sorted(chosen)
+        else:
+            source["episode_index"] = None
+    one_lerobot = len(sources) == 1 and next(iter(sources.values()))["source_format"] == "lerobot"
+    return {
+        "format": SEGMENTS_FORMAT,
+        "format_version": FORMAT_VERSION,
+        **export.provenance(),
+        "episode_index": next(iter(sources.values()))["episode_index"] if one_lerobot else None,
+        "sources": list(sources.values()),
+        "segments": records,
+    }
+
+
+def write_csv(path: Path, export: RetrievalExport, records: list[dict], fields: tuple[str, ...] = CSV_FIELDS) -> None:
     header = export.provenance()
     shared = {
         "dataset": header["dataset"],
@@ -110,7 +173,7 @@ def write_csv(path: Path, export: RetrievalExport, records: list[dict]) -> None:
         "is_tiny_random": header["is_tiny_random"],
     }
     with open(path, "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=CSV_FIELDS)
+        writer = csv.DictWriter(file, fieldnames=fields)
         writer.writeheader()
         for record in records:
             writer.writerow({**shared, **record})

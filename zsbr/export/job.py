@@ -30,11 +30,16 @@ class ExportSummary:
     seconds: float
     is_tiny_random: bool
     details: list[str] = field(default_factory=list)
+    unit: str = "episode"
+    count_segments: int = 0  # with unit segment or prefix
 
     def __str__(self) -> str:
+        what = f"{self.count_retrieved} of {self.count_scored} scored episodes retrieved"
+        if self.unit != "episode":
+            what = f"{self.count_segments} {self.unit}(s)"
         lines = [
-            f"exported task {self.task!r} on dataset {self.dataset!r} ({self.count_retrieved} of {self.count_scored} "
-            f"scored episodes retrieved) to {self.path} [{self.to}] in {self.seconds:.2f} s",
+            f"exported task {self.task!r} on dataset {self.dataset!r} ({what}) to {self.path} [{self.to}] "
+            f"in {self.seconds:.2f} s",
             *self.details,
         ]
         if self.is_tiny_random:
@@ -45,7 +50,7 @@ class ExportSummary:
 def run_export(warehouse: Warehouse, config: ExportConfig) -> ExportSummary:
     """Export a task's retrieval on a dataset; writes nothing to the warehouse, nor on a refusal."""
     started = time.perf_counter()
-    export = read_export(warehouse, config.task, config.dataset)
+    export = read_export(warehouse, config.task, config.dataset, config.unit)
     if config.to == "robomimic":
         path, details = export_robomimic(export, config)
     elif config.to == "episodes":
@@ -69,4 +74,6 @@ def run_export(warehouse: Warehouse, config: ExportConfig) -> ExportSummary:
         time.perf_counter() - started,
         export.is_tiny_random,
         details,
+        config.unit,
+        0 if export.segments is None else export.segments.num_rows,
     )

@@ -1,5 +1,7 @@
 """What an export writes, read in one read-only connection: a task's decisions on a dataset joined
-with their episodes' metadata, the dataset's episodes, the two models and the task's definition.
+with their episodes' metadata, the dataset's episodes, the two models and the task's definition;
+with --unit segment|prefix also the task's segments rows of that unit (zsbr/export/segments.py),
+read in the same connection as the decisions they were written with.
 
 The prompts and rules exported are the task as it decided (`retrieval_tasks`), not as it stands
 when the export runs: a task changed since its retrieval does not relabel the decisions. A
@@ -16,6 +18,7 @@ import pyarrow.compute as pc
 
 import zsbr
 from zsbr.errors import ZsbrError
+from zsbr.export.segments import FRAME_RANGE, read_segments
 from zsbr.retrieve.decisions import TINY_WARNING, Decisions, read_decisions
 from zsbr.retrieve.tasks import LIVE_TASK_NOTE, Task, decided_task
 from zsbr.storage import db
@@ -38,6 +41,8 @@ class RetrievalExport:
     task: Task
     task_recorded: bool  # False: the retrieval predates the record, `task` is the live definition
     models: dict  # "detector" / "clip" -> their models row
+    unit: str = "episode"  # episode | segment | prefix: what is exported
+    segments: pa.Table | None = None  # with unit segment or prefix: one row per segment (segments.py)
 
     @property
     def is_tiny_random(self) -> bool:
@@ -46,6 +51,14 @@ class RetrievalExport:
     def provenance(self) -> dict:
         """Who decided, and how: written into every export (JSON field, HDF5 attribute, Parquet metadata)."""
         task = self.task
+        cut = {}
+        if self.segments is not None:
+            cut = {
+                "unit": self.unit,
+                "segment_rules": sorted(set(self.segments["rule"].to_pylist())),
+                "count_segments": self.segments.num_rows,
+                "frame_range": FRAME_RANGE,
+            }
         return {
             "task": task.name,
             "dataset": self.decisions.dataset,
@@ -71,10 +84,11 @@ class RetrievalExport:
             "computed_at": pc.max(self.rows["computed_at"]).as_py().isoformat(),
             "exported_at": datetime.now(UTC).isoformat(),
             "zsbr_version": zsbr.__version__,
+            **cut,
         }
 
 
-def read_export(warehouse: Warehouse, task: str, dataset: str) -> RetrievalExport:
+def read_export(warehouse: Warehouse, task: str, dataset: str, unit: str = "episode") -> RetrievalExport:
     with db.read(warehouse) as con:
         decisions = read_decisions(con, task, dataset)
         rows = _joined(con, decisions)
@@ -84,13 +98,16 @@ def read_export(warehouse: Warehouse, task: str, dataset: str) -> RetrievalExpor
         ).to_arrow_table()
         models = _models(con, decisions)
         definition, recorded = decided_task(con, task, dataset)
+        segments = None
+        if unit != "episode":
+            segments = read_segments(con, decisions, unit, definition.unit if recorded else None)
     stale = rows.filter(pc.is_null(rows["source_id"]))["episode_id"].to_pylist()
     if stale:
         raise ZsbrError(
             f"retrievals for task {task!r} name {len(stale)} episode(s) not in dataset {dataset!r} "
             f"(e.g. {stale[0]!r}): the retrieval is stale, rerun it"
         )
-    return RetrievalExport(decisions, rows, episodes, definition, recorded, models)
+    return RetrievalExport(decisions, rows, episodes, definition, recorded, models, unit, segments)
 
 
 def _joined(con, decisions: Decisions) -> pa.Table:

@@ -11,6 +11,17 @@ demo names (episodes.source_episode, i.e. the episode id less any --episode-pref
 (num_steps = len(actions) = num_samples). A dataset of several source files is exported one file
 at a time (`--source FILE` picks it): robomimic trains on one file, and a filter key names demos
 of its own file only.
+
+With --unit segment|prefix, a new file instead (never in place): the source cut to the task's
+segments rows of that unit, one demo per segment (`write_cut`). robomimic 0.3.0 orders demos by
+the number after `demo_` (`int(name[5:])`), so the cut demos are demo_0, demo_1, ... in the
+source's demo order then segment order, and each says where it came from in its attributes:
+zsbr_source_demo, zsbr_unit, zsbr_segment_index, zsbr_source_start_step and zsbr_source_end_step
+(inclusive), zsbr_score, beside num_samples (end - start + 1) and the source demo's own
+attributes. Every array of a demo (actions, states, rewards, dones, obs/*, next_obs/*) is the
+source's rows [start_step, end_step]; data.attrs are the source's with `total` recounted. Masks:
+`mask/zsbr_<task>_segments` (or `_prefixes`) lists every cut demo, and each mask of the source
+(train, valid, ...) lists the cut demos of its demos.
 """
 
 from __future__ import annotations
@@ -43,6 +54,8 @@ class Source:
 
 def export_robomimic(export: RetrievalExport, config: ExportConfig) -> tuple[Path, list[str]]:
     """Write the masks; returns the file written and lines for the summary."""
+    if export.segments is not None:
+        return export_cut(export, config)
     sources = dataset_sources(export)
     path, uri = locate(sources, config)
     target = path if config.in_place else Path(config.out).resolve()
@@ -116,6 +129,127 @@ def locate(sources: dict[str, Source], config: ExportConfig) -> tuple[Path, str 
     return path, uri
 
 
+@dataclass(frozen=True)
+class Cut:
+    """One demo of the cut file: the source demo's rows start..end (inclusive)."""
+
+    name: str
+    source_demo: str
+    segment_index: int
+    start: int
+    end: int
+    score: float
+
+    @property
+    def length(self) -> int:
+        return self.end - self.start + 1
+
+
+def export_cut(export: RetrievalExport, config: ExportConfig) -> tuple[Path, list[str]]:
+    """--unit segment|prefix: a new file of the source's demos cut to the segments."""
+    sources = dataset_sources(export)
+    path, uri = locate(sources, config)
+    target = Path(config.out).resolve()
+    if target == path:
+        raise ZsbrError(f"{config.out} is the source file itself: --unit {config.unit} writes a new file, name another")
+    demos = file_demos(path)  # refusals come before any write
+    uri = uri or match_source(path, demos, sources, config.dataset)
+    check_demos(path, demos, sources[uri], config.dataset)
+    cuts = segment_cuts(export, uri, list(demos))
+    with atomic_output(target) as tmp:
+        write_cut(path, tmp, cuts, export.unit, config.mask_key, mask_attrs(export, uri))
+    count_demos = len({c.source_demo for c in cuts})
+    return target, [
+        f"  {len(cuts)} demo(s) cut from {count_demos} of the file's {len(demos)} demos, "
+        f"{sum(c.length for c in cuts)} samples; mask/{config.mask_key} lists them"
+    ]
+
+
+def segment_cuts(export: RetrievalExport, uri: str, order: list[str]) -> list[Cut]:
+    """The cut demos of the source's segments rows: demo_0, demo_1, ... in file then segment order."""
+    rows = [r for r in export.segments.to_pylist() if r["source_uri"] == uri]
+    if not rows:
+        raise ZsbrError(
+            f"no {export.unit} rows of task {export.task.name!r} on the episodes of {uri} (dataset "
+            f"{export.decisions.dataset!r}): nothing to cut"
+        )
+    position = {demo: i for i, demo in enumerate(order)}
+    rows.sort(key=lambda r: (position[r["source_episode"]], r["segment_index"]))
+    return [
+        Cut(f"demo_{i}", r["source_episode"], r["segment_index"], r["start_step"], r["end_step"], r["score"])
+        for i, r in enumerate(rows)
+    ]
+
+
+def write_cut(source: Path, path: Path, cuts: list[Cut], unit: str, key: str, attrs: dict) -> None:
+    """Write the cut file at `path`: the source's other top-level objects and attributes, its demos
+    cut, the masks mapped onto the cut demos and mask/<key> listing them all."""
+    try:
+        with h5py.File(source, "r") as src, h5py.File(path, "w") as dst:
+            _copy_attrs(src, dst)
+            for name in src:
+                if name not in ("data", "mask"):
+                    src.copy(src[name], dst, name=name)
+            data = dst.create_group("data")
+            _copy_attrs(src["data"], data)
+            data.attrs["total"] = sum(c.length for c in cuts)
+            for cut in cuts:
+                demo = src["data"][cut.source_demo]
+                group = data.create_group(cut.name)
+                _copy_rows(demo, group, cut, demo["actions"].shape[0], f"data/{cut.source_demo}")
+                _copy_attrs(demo, group)
+                group.attrs.update(
+                    {
+                        "num_samples": cut.length,
+                        "zsbr_source_demo": cut.source_demo,
+                        "zsbr_unit": unit,
+                        "zsbr_segment_index": cut.segment_index,
+                        "zsbr_source_start_step": cut.start,
+                        "zsbr_source_end_step": cut.end,
+                        "zsbr_score": cut.score,
+                    }
+                )
+            masks = dst.create_group("mask")
+            for name, members in src["mask"].items() if "mask" in src else ():
+                if name == key or not isinstance(members, h5py.Dataset):
+                    continue
+                listed = {m.decode() if isinstance(m, bytes) else str(m) for m in np.atleast_1d(members[()])}
+                mapped = masks.create_dataset(
+                    name, data=np.array([c.name for c in cuts if c.source_demo in listed], dtype="S")
+                )
+                _copy_attrs(members, mapped)
+            mask = masks.create_dataset(key, data=np.array([c.name for c in cuts], dtype="S"))
+            mask.attrs.update(attrs)
+    except (OSError, ValueError, TypeError, KeyError) as exc:  # h5py's errors
+        raise ZsbrError(f"cannot cut {source} into {path.name} ({exc})") from exc
+
+
+def _copy_attrs(src, dst) -> None:
+    for name, value in src.attrs.items():
+        dst.attrs[name] = value
+
+
+def _copy_rows(src: h5py.Group, dst: h5py.Group, cut: Cut, length: int, where: str) -> None:
+    """Every dataset under `src` (nested groups too) as its rows cut.start..cut.end; scalars whole."""
+    for name, item in src.items():
+        if isinstance(item, h5py.Group):
+            group = dst.create_group(name)
+            _copy_attrs(item, group)
+            _copy_rows(item, group, cut, length, f"{where}/{name}")
+        elif isinstance(item, h5py.Dataset):
+            if item.ndim == 0:
+                src.copy(item, dst, name=name)
+                continue
+            if item.shape[0] != length:
+                raise ZsbrError(
+                    f"{where}/{name} has {item.shape[0]} rows, not the demo's {length} steps: cannot cut it to steps"
+                )
+            options = {"compression": item.compression, "compression_opts": item.compression_opts}
+            options = {**options, "shuffle": item.shuffle} if item.compression else {}
+            cut_rows = dst.create_dataset(name, data=item[cut.start : cut.end + 1], **options)
+            _copy_attrs(item, cut_rows)
+
+
 def not_robomimic(dataset: str, formats: list[str]) -> ZsbrError:
     hint = (
         " (raw robosuite demo.hdf5 has no observations to train on: convert it with robomimic's "
@@ -125,7 +259,8 @@ def not_robomimic(dataset: str, formats: list[str]) -> ZsbrError:
     )
     return ZsbrError(
         f"dataset {dataset!r} comes from {', '.join(formats)} source(s), not robomimic HDF5: --to robomimic "
-        f"adds filter keys to a robomimic file{hint}; --to episodes or --to parquet export any dataset"
+        f"adds filter keys to (or, with --unit, cuts) a robomimic file{hint}; --to episodes or --to parquet "
+        "export any dataset"
     )
 
 
