@@ -24,6 +24,9 @@ $(INSTALLED): pyproject.toml Makefile
 	$(PIP) install torch==2.13.0
 	# robosuite without its mink==0.0.5 pin (mink forces numpy<2); its other deps are in pyproject
 	$(PIP) install --no-deps robosuite==1.5.2
+	# robomimic's own reader, for the tests that read zsbr's exports with it (its torch/torchvision
+	# pins would replace the CPU wheel; what its dataset code imports is installed already)
+	$(PIP) install --no-deps robomimic==0.3.0
 	# every extra (the core alone: `pip install .`; see pyproject.toml) and the test tools
 	$(PIP) install -e '.[all,test]'
 	touch $@

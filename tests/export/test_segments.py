@@ -269,7 +269,7 @@ def test_robomimic_sequence_dataset_reads_the_cut(segmented, tmp_path, capsys):
     python = _robomimic_python()
     if python is None:
         pytest.skip(
-            "robomimic is not importable here: set ZSBR_ROBOMIMIC_PYTHON to a venv's python with robomimic 0.3.0 "
+            "robomimic is not importable here (`make install` installs robomimic 0.3.0): set ZSBR_ROBOMIMIC_PYTHON to a venv's python with robomimic 0.3.0 "
             "(bench/peer_robomimic.py says how to make one)"
         )
     out = tmp_path / "multi_segments.hdf5"
