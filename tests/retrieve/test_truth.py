@@ -65,6 +65,7 @@ def test_curve_metrics_equal_numpy_over_the_views(staged, tiny_models, capsys):
     )
     out = capsys.readouterr().out
     assert "these scores are meaningless" in out and "against stage_done" in out
+    assert "scored with TINY RANDOM-WEIGHT models: these figures are meaningless" in out
     with db.read(staged) as con:
         frames = con.execute(
             "SELECT episode_id, step_index, holds FROM task_frame_curves WHERE task = 'done_task' ORDER BY ALL"

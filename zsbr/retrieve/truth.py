@@ -19,6 +19,7 @@ For a sub-goal sequence, with one truth column per sub-goal, in order:
 from __future__ import annotations
 
 from zsbr.errors import ZsbrError
+from zsbr.retrieve.decisions import tiny_warning
 from zsbr.storage.warehouse import check_identifier
 
 
@@ -58,6 +59,13 @@ def _scope(con, task: str, dataset: str) -> dict:
             f"task {task!r} on {dataset!r}: {'no scored frames: run `zsbr retrieve` first' if not scopes else 'several models or cameras scored: metrics need one'}"
         )
     return dict(zip(("detector_key", "clip_key", "camera"), scopes[0]), task=task, dataset=dataset)
+
+
+def _is_tiny(con, keys: list[str]) -> bool:
+    return con.execute(
+        "SELECT coalesce(bool_or(is_tiny_random), false) FROM models WHERE list_contains($keys, model_key)",
+        {"keys": keys},
+    ).fetchall()[0][0]
 
 
 def curve_metrics(con, task: str, dataset: str, column: str) -> dict:
@@ -105,6 +113,7 @@ def curve_metrics(con, task: str, dataset: str, column: str) -> dict:
     ).fetchall()[0]
     return {
         "truth": column,
+        "is_tiny_random": _is_tiny(con, [params["detector_key"], params["clip_key"]]),
         "count_frames": count,
         "count_truth": actual,
         "count_holding": predicted,
@@ -175,8 +184,14 @@ def sequence_metrics(con, sequence, dataset: str, columns: list[str]) -> dict:
     """
     params = {"sequence": sequence.name, "dataset": dataset, "first": sequence.subgoals[0]}
     count_frames, span_accuracy, count_episodes, progress_accuracy = con.execute(query, params).fetchall()[0]
+    keys = con.execute(
+        "SELECT DISTINCT unnest([detector_key, clip_key]) FROM subgoal_spans WHERE sequence = $sequence "
+        "AND dataset = $dataset",
+        {"sequence": sequence.name, "dataset": dataset},
+    ).fetchall()
     return {
         "truth": columns,
+        "is_tiny_random": _is_tiny(con, [k for (k,) in keys]),
         "count_frames": count_frames,
         "span_accuracy": span_accuracy,
         "count_episodes": count_episodes,
@@ -192,15 +207,17 @@ def format_truth_metrics(metrics: dict) -> str:
         return "-" if value is None else f"{value:+.3f}"
 
     if "span_accuracy" in metrics:
-        return (
+        text = (
             f"against {', '.join(metrics['truth'])}: span accuracy {pct(metrics['span_accuracy'])} of "
             f"{metrics['count_frames']} frames, progress accuracy {pct(metrics['progress_accuracy'])} of "
             f"{metrics['count_episodes']} episodes"
         )
-    return (
-        f"against {metrics['truth']} ({metrics['count_truth']} of {metrics['count_frames']} cached frames true): "
-        f"frame precision {pct(metrics['precision'])}, recall {pct(metrics['recall'])}, F1 {pct(metrics['f1'])}; "
-        f"segment IoU {pct(metrics['segment_iou'])} (pooled {pct(metrics['segment_iou_pooled'])}); "
-        f"value-order correlation {num(metrics['value_order_correlation'])} over "
-        f"{metrics['count_success_episodes']} successful episodes"
-    )
+    else:
+        text = (
+            f"against {metrics['truth']} ({metrics['count_truth']} of {metrics['count_frames']} cached frames true): "
+            f"frame precision {pct(metrics['precision'])}, recall {pct(metrics['recall'])}, F1 {pct(metrics['f1'])}; "
+            f"segment IoU {pct(metrics['segment_iou'])} (pooled {pct(metrics['segment_iou_pooled'])}); "
+            f"value-order correlation {num(metrics['value_order_correlation'])} over "
+            f"{metrics['count_success_episodes']} successful episodes"
+        )
+    return text + (f" ({tiny_warning('scored', 'these figures are')})" if metrics["is_tiny_random"] else "")
