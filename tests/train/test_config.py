@@ -53,7 +53,7 @@ def test_bad_config_files_are_errors(tmp_path, spec, message):
 def test_task_goes_with_retrieved_only():
     with pytest.raises(ZsbrError, match="needs --task"):
         build_config("d", "retrieved")
-    with pytest.raises(ZsbrError, match="retrieved only"):
+    with pytest.raises(ZsbrError, match=r"--task applies to --selection retrieved \| segments \| prefixes only"):
         build_config("d", "all", task="nut_assembly")
     assert DEFAULT_CONFIG_PATH.is_file()
 

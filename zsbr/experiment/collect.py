@@ -19,18 +19,17 @@ from dataclasses import asdict, dataclass, field
 
 from zsbr.evaluate.stats import wilson_interval
 from zsbr.experiment.plan import Cell, Plan, Run
+from zsbr.experiment.stages import retrieved_count
 from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
 from zsbr.train import run_dir
-from zsbr.train.methods import METHODS
 
 METRICS_SQL = """
 SELECT count_labelled, count_correct_by_episode_task, detector_key, clip_key
 FROM task_retrieval_metrics WHERE task = $task AND dataset = $dataset
 """
 TINY_SQL = "SELECT model_key FROM models WHERE is_tiny_random AND model_key IN ($detector, $clip)"
-BASELINES = tuple(name for name, m in METHODS.items() if m.needs is None)  # all, success_only: no task needed
-RETRIEVED_SQL = "SELECT count(*) FROM retrievals WHERE task = $task AND dataset = $dataset AND retrieved"
+BASELINES = ("all", "success_only")  # every row of a group is compared with these (the oracle plus segments is a row)
 
 
 @dataclass
@@ -220,13 +219,7 @@ def _success(con, plan: Plan, cell: Cell) -> Success:
     runs, missing, empty = [], [], []
     for run in (r for r in plan.runs() if r.cell.id == cell.id):
         result = _run_result(run, plan)
-        if (
-            result is None
-            and run.retrieval_task
-            and not con.execute(RETRIEVED_SQL, {"task": run.retrieval_task, "dataset": run.dataset.name}).fetchall()[0][
-                0
-            ]
-        ):
+        if result is None and run.retrieval_task and not retrieved_count(con, run):
             empty.append(str(run.out))
             continue
         if result is None or result.rate is None:
@@ -267,6 +260,20 @@ def _selected(success: Success) -> str:
         return "-"
     s = success.per_run[0].selection
     text = f"{s['count_episodes']}/{s['count_dataset_episodes']} ep, {s['count_labelled_successes']} labelled succ"
+    spans = s.get("segments")
+    if spans:
+        text += (
+            f"; {spans['count_spans']} span(s), {spans['count_steps']} of their episodes' "
+            f"{spans['count_steps_of_episodes']} steps"
+        )
+        if "count_steps_success_stage" in spans:
+            text += f", success stage holds on {spans['count_steps_success_stage'] / spans['count_steps']:.0%} of them"
+        if "count_failures" in spans:
+            ends = ", ".join(f"{k} {v}" for k, v in spans["failures_end_at"].items()) or "-"
+            text += (
+                f"; {spans['count_failures_contributing']}/{spans['count_failures']} failures add "
+                f"{spans['count_steps_from_failures']} steps (ending at: {ends})"
+            )
     br = s.get("behavior_retrieval")
     if br:
         from_successes = br["count_retrieved_from_successes"] / br["count_retrieved"] if br["count_retrieved"] else 0.0

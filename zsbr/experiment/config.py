@@ -13,6 +13,7 @@ from pathlib import Path
 from zsbr import resources
 from zsbr.config import build, read_file
 from zsbr.errors import ZsbrError
+from zsbr.frames import FrameSelection
 from zsbr.retrieve.tasks import CROPS
 from zsbr.sim.envs import SIM_TASKS
 from zsbr.storage.warehouse import check_identifier
@@ -74,6 +75,15 @@ class ExperimentSection:
     description: str = ""
     render_size: int = 256  # last frames for retrieval, as the paper's agentview images
     camera: str = "agentview"
+    # the frames rendered and embedded where a row trains on retrieved segments (a frame selection
+    # of zsbr.frames): a success curve needs frames over time, not only the last one
+    segment_frames: str = "stride:10"
+
+    def __post_init__(self):
+        selection = FrameSelection.parse(self.segment_frames, "experiment segment_frames")
+        if selection.kind in ("last", "steps"):
+            _fail("[experiment] segment_frames", f"{self.segment_frames!r}: segments need all or stride:N frames")
+        object.__setattr__(self, "segment_frames", str(selection))
 
 
 @dataclass(frozen=True)
@@ -104,17 +114,27 @@ class ModelSpec:
 @dataclass(frozen=True)
 class RowSpec:
     name: str
-    method: str  # a training selection of zsbr.train.methods: all | success_only | retrieved | behavior_retrieval
-    models: str | None = None  # retrieved: a [models.X] pair
+    # a training selection of zsbr.train.methods: all | success_only | retrieved | behavior_retrieval |
+    # segments | prefixes | success_only_plus_segments
+    method: str
+    models: str | None = None  # retrieved, segments, prefixes: a [models.X] pair
     crop: str = "box"  # retrieved: box (the method) | whole (CLIP on the whole frame, the ablation)
     paper_accuracy: dict[str, float] = field(default_factory=dict)  # group -> the paper's figure
     paper_success: dict[str, float] = field(default_factory=dict)
+    # this row's changes to the experiment's BC config, by section (not [run]: the preset sets the
+    # steps, the run its seed), e.g. { optim = { batch_size = 200 } }
+    train: dict[str, dict] = field(default_factory=dict)
 
     @property
     def needs(self) -> str | None:
         """What its method needs beyond the dataset (zsbr.train.methods): `task` (a retrieval the
         experiment makes from `models` and `crop`), `task_data` (expert episodes), or nothing."""
         return METHODS[self.method].needs
+
+    @property
+    def unit(self) -> str | None:
+        """The retrieval unit whose segments its method trains on (segment, prefix), or None."""
+        return METHODS[self.method].unit
 
 
 @dataclass(frozen=True)
@@ -147,6 +167,7 @@ class Experiment:
     train_config: Path  # the BC config every run starts from (sizes override its steps)
     render_size: int
     camera: str
+    segment_frames: str
     datasets: dict[str, DatasetSpec]
     models: dict[str, ModelSpec]
     tables: dict[str, TableSpec]
@@ -189,6 +210,9 @@ def load(path: Path | str, preset: str) -> Experiment:
     train_config = (path.parent / (sizes.train_config or top.train_config)).resolve()
     if not train_config.is_file():
         _fail("train_config", f"{train_config}: no such file")
+    for table in tables.values():
+        for row in table.rows:
+            _check_train(f"[tables.{table.name}] row {row.name!r} train", row, train_config)
     return Experiment(
         name=top.name,
         path=path.resolve(),
@@ -196,6 +220,7 @@ def load(path: Path | str, preset: str) -> Experiment:
         train_config=train_config,
         render_size=top.render_size,
         camera=top.camera,
+        segment_frames=top.segment_frames,
         datasets={name: replace(d, episodes=sizes.episodes[name]) for name, d in datasets.items()},
         models=models,
         tables=tables,
@@ -261,7 +286,20 @@ def _row(where: str, spec, models: dict, columns: tuple[str, ...]) -> RowSpec:
         if row.crop not in CROPS:
             _fail(where, f"crop {row.crop!r}: expected one of {list(CROPS)}")
     elif "models" in spec or "crop" in spec:
-        _fail(where, "models and crop are settings of method = 'retrieved' rows")
+        needing = [name for name, m in METHODS.items() if m.needs == "task"]
+        _fail(where, f"models and crop are settings of rows whose method is {' | '.join(needing)}")
     elif columns == ("accuracy",):
         _fail(where, f"method {row.method!r} has no retrieval accuracy: the table's only column")
     return row
+
+
+def _check_train(where: str, row: RowSpec, train_config: Path) -> None:
+    """A row's BC config changes, checked now on the experiment's BC config (a one-line error)."""
+    if not row.train:
+        return
+    from zsbr.train.config import build_config, with_sections
+
+    needs = {row.needs: "x"} if row.needs else {}
+    with_sections(
+        build_config("prior", row.method, config_path=train_config, **needs), row.train, f"experiment {where}"
+    )

@@ -113,9 +113,12 @@ class Plan:
         return next(name for name, d in self.experiment.datasets.items() if task in d.tasks)
 
     def retrieval_task(self, cell: Cell) -> str:
-        """The experiment's own task for a retrieved row: the catalog task with the row's models and crop."""
-        return f"{self.experiment.name}_{cell.group.task}_{cell.row.models}" + (
-            "_whole" if cell.row.crop == "whole" else ""
+        """The experiment's own task for a retrieved row: the catalog task with the row's models and
+        crop, and the unit of a row that trains on segments (its own task: a retrieval writes one unit)."""
+        return (
+            f"{self.experiment.name}_{cell.group.task}_{cell.row.models}"
+            + ("_whole" if cell.row.crop == "whole" else "")
+            + (f"_{cell.row.unit}" if cell.row.unit else "")
         )
 
     def instances(self) -> list[Instance]:
@@ -127,13 +130,25 @@ class Plan:
         return list(seen.values())
 
     def rendered(self) -> set[str]:
-        """Warehouse names of the instances whose last frames a retrieval scores."""
+        """Warehouse names of the instances whose frames a retrieval scores."""
         return {
             self.instance(c.group.dataset, s).name
             for c in self.cells
             if c.retrieves
             for s in self.experiment.sizes.dataset_seeds
         }
+
+    def frames(self, instance_name: str) -> str:
+        """The frames rendered and embedded for an instance: the experiment's segment_frames where a
+        kept row trains on its segments (they include the last frame), else the last frame."""
+        for cell in self.cells:
+            if cell.retrieves and cell.row.unit:
+                if any(
+                    self.instance(cell.group.dataset, s).name == instance_name
+                    for s in self.experiment.sizes.dataset_seeds
+                ):
+                    return self.experiment.segment_frames
+        return "last"
 
     def experts(self) -> list[Instance]:
         tasks = dict.fromkeys(c.group.task for c in self.cells if c.needs_expert and c.trains)

@@ -13,6 +13,7 @@ from pathlib import Path
 from zsbr.experiment.collect import CellResult, Results, TableResult
 from zsbr.retrieve.decisions import TINY_WARNING
 from zsbr.storage.atomic import atomic_output
+from zsbr.train.methods import METHODS
 
 
 def _pct(value) -> str:
@@ -36,7 +37,8 @@ def _figures(cell: CellResult) -> dict[str, str]:
         if not p.trials:
             out["success"] = "not run"
             if success.nothing_retrieved:
-                out["success"] = f"no episodes retrieved ({len(success.nothing_retrieved)} run(s))"
+                what = f"{METHODS[cell.method].unit}s" if METHODS[cell.method].unit else "episodes"
+                out["success"] = f"no {what} retrieved ({len(success.nothing_retrieved)} run(s))"
         else:
             lo, hi = p.ci95
             out["success"] = (

@@ -100,14 +100,16 @@ def run_experiment(warehouse: Warehouse, job: ExperimentJob, progress: bool = Tr
     for instance in [*plan.instances(), *plan.experts()]:
         _say(stages.generate(instance, job.workers, progress))
         if instance.name in rendered:
-            _say(stages.render(instance, experiment.camera, experiment.render_size, progress))
+            frames = plan.frames(instance.name)
+            _say(stages.render(instance, experiment.camera, experiment.render_size, progress, frames))
         _say(stages.ingest(warehouse, instance, progress))
 
     retrievals = plan.retrievals()
     if retrievals:
         _stage("embed: detector candidates, crops and CLIP embeddings, once per frame and model pair")
         for model_name, instance in dict.fromkeys((c.row.models, i) for c, i in retrievals):
-            _say(stages.embed(warehouse, instance, experiment.models[model_name], experiment.camera, progress))
+            model = experiment.models[model_name]
+            _say(stages.embed(warehouse, instance, model, experiment.camera, progress, plan.frames(instance.name)))
         _stage("retrieve: each row's task on each dataset seed, and its page")
         for cell, instance in retrievals:
             _say(stages.retrieve(warehouse, plan, cell, instance))

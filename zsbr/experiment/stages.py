@@ -62,15 +62,16 @@ def _same_file(made: dict, wanted: dict) -> bool:
     return {k: v for k, v in made.items() if k not in ignore} == {k: v for k, v in wanted.items() if k not in ignore}
 
 
-def render(instance: Instance, camera: str, size: int, progress: bool) -> list[str]:
-    """Last frames of every episode, unless rendered already at this camera and size."""
+def render(instance: Instance, camera: str, size: int, progress: bool, frames: str = "last") -> list[str]:
+    """The frames of every episode a retrieval scores (the last; over time for segments), unless
+    rendered already at this camera, size and selection."""
     from zsbr.sim.render import RENDER_ATTR, RenderConfig, render_file
 
     lines = []
     for path in instance.files:
-        config = RenderConfig(str(path), (camera,), size, "last")
+        config = RenderConfig(str(path), (camera,), size, frames)
         made = _attr(path, RENDER_ATTR) or {}
-        if (made.get("cameras"), made.get("size"), made.get("frames")) == ([camera], size, "last"):
+        if (made.get("cameras"), made.get("size"), made.get("frames")) == ([camera], size, config.frames):
             lines.append(f"{path}: rendered already")
             continue
         lines.append(str(render_file(config, progress=progress)))
@@ -90,17 +91,18 @@ def ingest(warehouse: Warehouse, instance: Instance, progress: bool) -> list[str
     ]
 
 
-def embed(warehouse: Warehouse, instance: Instance, model, camera: str, progress: bool) -> str:
+def embed(warehouse: Warehouse, instance: Instance, model, camera: str, progress: bool, frames: str = "last") -> str:
     from zsbr.embed import EmbedConfig, run_embed
     from zsbr.models import offline_fallback
 
     model = offline_fallback(model)  # tiny random models where the hub cannot be reached (said loudly)
-    config = EmbedConfig(dataset=instance.name, detector=model.detector, clip=model.clip, frames="last", camera=camera)
+    config = EmbedConfig(dataset=instance.name, detector=model.detector, clip=model.clip, frames=frames, camera=camera)
     return str(run_embed(warehouse, config, progress=progress))
 
 
 def retrieve(warehouse: Warehouse, plan: Plan, cell, instance: Instance) -> str:
-    """The row's own task (the catalog task with the row's models, threshold and crop), retrieved."""
+    """The row's own task (the catalog task with the row's models, threshold, crop and, for a row
+    trained on segments, unit), retrieved."""
     from zsbr.embed.fill import fill_task_crops
     from zsbr.models import offline_fallback
     from zsbr.retrieve.retrieve import RetrieveConfig, run_retrieval
@@ -109,9 +111,11 @@ def retrieve(warehouse: Warehouse, plan: Plan, cell, instance: Instance) -> str:
     model = plan.experiment.models[cell.row.models]
     name = plan.retrieval_task(cell)
     with db.write(warehouse) as con:
+        base = get_task(con, cell.group.task)
         task = replace(
-            get_task(con, cell.group.task),
+            base,
             name=name,
+            unit=cell.row.unit or base.unit,
             detector=model.detector,
             clip=model.clip,
             threshold=model.threshold,
@@ -149,7 +153,7 @@ def _user_tasks(con):
 
 def train_config(run: Run, plan: Plan):
     """The run's TrainConfig: the experiment's BC config, the preset's steps, the run's seed."""
-    from zsbr.train.config import build_config
+    from zsbr.train.config import build_config, with_sections
 
     extra = {"task_data": run.expert.name} if run.expert else {}
     sizes = plan.experiment.sizes
@@ -161,18 +165,29 @@ def train_config(run: Run, plan: Plan):
         steps=sizes.steps,
         **extra,
     )
+    if run.cell.row.train:  # the row's own changes (Behavior Retrieval's batch of 100 + 100: optim.batch_size 200)
+        config = with_sections(config, run.cell.row.train, f"experiment row {run.cell.row.name!r} train")
     config = replace(config, run=replace(config.run, seed=run.train_seed))
     if run.expert and sizes.vae_steps:
         config = replace(config, behavior_retrieval=replace(config.behavior_retrieval, vae_steps=sizes.vae_steps))
     return config
 
 
+RETRIEVED_SQL = "SELECT count(*) FROM retrievals WHERE task = $task AND dataset = $dataset AND retrieved"
+SEGMENTS_SQL = "SELECT count(*) FROM segments WHERE task = $task AND dataset = $dataset AND unit = $unit"
+
+
+def retrieved_count(con, run: Run) -> int:
+    """What a retrieved run has to train on: its retrieval's episodes, or its unit's segments."""
+    params = {"task": run.retrieval_task, "dataset": run.dataset.name}
+    if run.cell.row.unit:
+        return con.execute(SEGMENTS_SQL, {**params, "unit": run.cell.row.unit}).fetchall()[0][0]
+    return con.execute(RETRIEVED_SQL, params).fetchall()[0][0]
+
+
 def count_retrieved(warehouse: Warehouse, run: Run) -> int:
     with db.read(warehouse) as con:
-        return con.execute(
-            "SELECT count(*) FROM retrievals WHERE task = $task AND dataset = $dataset AND retrieved",
-            {"task": run.retrieval_task, "dataset": run.dataset.name},
-        ).fetchall()[0][0]
+        return retrieved_count(con, run)
 
 
 def _differences(made: dict, wanted: dict, prefix: str = "") -> list[str]:
@@ -212,7 +227,8 @@ def train(warehouse: Warehouse, run: Run, plan: Plan, progress: bool) -> str:
     if run.out.exists():  # stopped before its first checkpoint: nothing in it can be resumed
         shutil.rmtree(run.out)
     if run.retrieval_task and not count_retrieved(warehouse, run):
-        return f"{run.out}: {NOTHING_RETRIEVED}: nothing to train"
+        nothing = f"the retrieval cut no {run.cell.row.unit}s" if run.cell.row.unit else NOTHING_RETRIEVED
+        return f"{run.out}: {nothing}: nothing to train"
     summary = train_run(warehouse, config, run.out, progress=progress)
     return f"{run.out}: trained {summary['steps']} steps in {summary['wall_s']:.0f} s"
 

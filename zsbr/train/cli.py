@@ -1,5 +1,6 @@
-"""`zsbr train`: train BC-RNN-GMM on all, successful, or retrieved episodes of a dataset, or on
-the steps Behavior Retrieval finds near a task dataset's demos; or continue a run (`--resume RUN`)."""
+"""`zsbr train`: train BC-RNN-GMM on all, successful, or retrieved episodes of a dataset, on the
+segments a retrieval cut (or the stage-label oracle's parts of episodes), or on the steps Behavior
+Retrieval finds near a task dataset's demos; or continue a run (`--resume RUN`)."""
 
 from __future__ import annotations
 

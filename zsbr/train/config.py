@@ -22,7 +22,10 @@ from zsbr.storage.warehouse import check_identifier
 from zsbr.train.methods import METHODS, NAMES
 
 DEFAULT_CONFIG_PATH = resources.train_config_path("bc_rnn_gmm")
-NEEDED_BY = {method.needs: method.name for method in METHODS.values() if method.needs}  # field -> its method
+NEEDED_BY: dict[str, tuple[str, ...]] = {}  # field -> the methods that need it
+for _method in METHODS.values():
+    if _method.needs:
+        NEEDED_BY[_method.needs] = (*NEEDED_BY.get(_method.needs, ()), _method.name)
 
 
 def _require(condition: bool, message: str) -> None:
@@ -181,7 +184,7 @@ class BehaviorRetrievalConfig:
 class TrainConfig:
     dataset: str = option(help="dataset name given at ingest")
     selection: str = option(choices=NAMES, help="which episodes to train on (zsbr.train.methods)")
-    task: str | None = option(None, help="retrieval task (for --selection retrieved)")
+    task: str | None = option(None, help="retrieval task (for --selection retrieved, segments, prefixes)")
     task_data: str | None = option(
         None,
         metavar="DATASET",
@@ -197,13 +200,14 @@ class TrainConfig:
     def __post_init__(self):
         check_identifier(self.dataset, "dataset name")
         _require(self.selection in METHODS, f"selection {self.selection!r} is not one of {NAMES}")
-        for name, owner in NEEDED_BY.items():  # what one method needs, the others must leave unset
+        for name, owners in NEEDED_BY.items():  # what some methods need, the others must leave unset
             flag = spelling(name)
             if METHODS[self.selection].needs == name:
                 _require(getattr(self, name) is not None, f"--selection {self.selection} needs {flag}")
             else:
                 _require(
-                    getattr(self, name) is None, f"{flag} applies to --selection {owner} only, not {self.selection}"
+                    getattr(self, name) is None,
+                    f"{flag} applies to --selection {' | '.join(owners)} only, not {self.selection}",
                 )
         if self.task is not None:
             check_identifier(self.task, "task name")
@@ -256,6 +260,23 @@ def build_config(
     spec = {**spec, "dataset": dataset, "selection": selection, "task": task, "task_data": task_data}
     spec = _with_bounds(spec, steps, epochs)
     return TrainConfig.from_dict(spec, str(config_path or "command line"))
+
+
+OVERRIDABLE = ("data", "policy", "optim", "eval", "behavior_retrieval")  # what with_sections may set
+
+
+def with_sections(config: TrainConfig, sections: dict, where: str) -> TrainConfig:
+    """`config` with the fields `sections` names ({section: {field: value}}) replaced, checked as a
+    config file's are; [run] is not among them (a run's bounds and seed come from elsewhere)."""
+    unknown = sorted(set(sections) - set(OVERRIDABLE))
+    if unknown:
+        raise ZsbrError(f"{where}: cannot set {unknown} (sections it may set: {list(OVERRIDABLE)})")
+    spec = config.to_dict()
+    for name, fields in sections.items():
+        if not isinstance(fields, dict):
+            raise ZsbrError(f"{where}: [{name}] must be a table of fields, got {fields!r}")
+        spec[name] = {**spec[name], **fields}
+    return TrainConfig.from_dict(spec, where)
 
 
 def with_bounds(config: TrainConfig, steps: int | None = None, epochs: int | None = None) -> TrainConfig:

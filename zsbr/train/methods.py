@@ -9,8 +9,8 @@ A method is a class built from the run's TrainConfig with four steps:
     select(warehouse) -> Selection  the episodes (and steps) the run trains on
     save(run)                     keep what `prepare` made in the run directory
 
-Adding one is a class (zsbr.train.selection.EpisodeSelection for whole episodes) and a line
-below. The names are known without importing the classes: a method's module is imported when a
+Adding one is a class (zsbr.train.selection.EpisodeSelection for whole episodes,
+zsbr.train.segments.SpanSelection for spans of steps) and a line below. The names are known without importing the classes: a method's module is imported when a
 run uses it (Behavior Retrieval's brings torch; `zsbr train --help` need not).
 """
 
@@ -26,7 +26,8 @@ from zsbr.errors import ZsbrError
 class Method:
     name: str
     implementation: str  # module:Class
-    needs: str | None = None  # the TrainConfig field it requires and every other method leaves unset
+    needs: str | None = None  # the TrainConfig field it requires and the methods not needing it leave unset
+    unit: str | None = None  # the retrieval unit whose `segments` rows it trains on (segment | prefix)
 
     def load(self) -> type:
         module, _, name = self.implementation.partition(":")
@@ -40,6 +41,9 @@ METHODS = {
         Method("success_only", "zsbr.train.selection:SuccessOnly"),
         Method("retrieved", "zsbr.train.selection:Retrieved", needs="task"),
         Method("behavior_retrieval", "zsbr.train.behavior_retrieval:BehaviorRetrieval", needs="task_data"),
+        Method("segments", "zsbr.train.segments:RetrievedSegments", needs="task", unit="segment"),
+        Method("prefixes", "zsbr.train.segments:RetrievedPrefixes", needs="task", unit="prefix"),
+        Method("success_only_plus_segments", "zsbr.train.segments:SuccessOnlyPlusSegments"),
     )
 }
 NAMES = tuple(METHODS)

@@ -39,10 +39,16 @@ class Selection:
     starts: dict[str, list[int]] | None = None
     task_part: Selection | None = None
     behavior_retrieval: dict | None = None
+    # segments, prefixes, success_only_plus_segments: the (first, last) steps of each selected
+    # episode that sequences start in and never read past (zsbr.train.sequences), and what they are
+    spans: dict[str, list[tuple[int, int]]] | None = None
+    segments: dict | None = None
 
     @property
     def total_steps(self) -> int:
-        """Sequence starts: every step of the selected episodes, or their `starts`."""
+        """Sequence starts: every step of the selected episodes, their `starts`, or their spans' steps."""
+        if self.spans is not None:
+            return sum(e - s + 1 for spans in self.spans.values() for s, e in spans)
         if self.starts is None:
             return sum(self.num_steps.values())
         return sum(len(s) for s in self.starts.values())
@@ -61,6 +67,9 @@ class Selection:
         if self.task_part is not None:
             out["task_data"] = self.task_part.to_dict()
             out["behavior_retrieval"] = self.behavior_retrieval
+        if self.spans is not None:
+            out["segments"] = self.segments
+            out["spans"] = {e: [[s, t] for s, t in spans] for e, spans in sorted(self.spans.items())}
         return {**out, "env_metas": self.env_metas, "episode_ids": self.episode_ids}
 
     def __str__(self) -> str:
@@ -74,6 +83,8 @@ class Selection:
             )
         if self.retrieval and self.retrieval["is_tiny_random"]:
             text += f" ({TINY_WARNING})"
+        if self.segments:
+            text += f", in {self.segments['count_spans']} {self.segments['what']}"
         if self.behavior_retrieval:
             found = self.behavior_retrieval
             text += (
@@ -84,13 +95,13 @@ class Selection:
 
 
 def dataset_episodes(warehouse: Warehouse, dataset: str) -> list[dict]:
-    """Every episode of `dataset`: episode_id, num_steps, success_label, env_meta."""
+    """Every episode of `dataset`: episode_id, num_steps, success_label, env_meta, task."""
     files = [str(f) for f in warehouse.source_files("episodes", dataset)]
     if not files:
         known = sorted({d.parent.name for d in warehouse.source_dirs()})
         raise ZsbrError(f"dataset {dataset!r} is not in warehouse {warehouse.root} (datasets: {known or 'none'})")
     table = pads.dataset(files, format="parquet").to_table(
-        columns=["episode_id", "num_steps", "success_label", "env_meta"],
+        columns=["episode_id", "num_steps", "success_label", "env_meta", "task"],
         filter=pads.field("dataset") == dataset,
     )
     return table.to_pylist()

@@ -3,7 +3,13 @@
 As robomimic's SequenceDataset with pad_seq_length=True and no frame stacking: every step of an
 episode starts one sequence of seq_length steps (or only the chosen steps, `starts`, as Behavior
 Retrieval chooses them); a sequence running past the episode's end is padded by repeating the
-last step's observation and action (and the pad mask says which steps are real). Episodes are
+last step's observation and action (and the pad mask says which steps are real).
+
+With `spans` (episode -> its (first, last) steps, inclusive: retrieved segments, the oracle's
+successful parts) only the steps of a span start sequences, and a span's last step is an end
+like an episode's: a sequence never reads a step past it but is padded by repeating it, so a
+span shorter than seq_length still trains (one sequence per step of it, the rest padding). The
+observation statistics are then those of the spans' steps alone. Episodes are
 loaded in chunks of at most max_resident_steps steps; each epoch shuffles the episodes across
 chunks and the sequences within a chunk. When everything fits in one chunk it is read once and
 kept.
@@ -29,8 +35,30 @@ class Batch:
     images: dict[str, np.ndarray]  # camera -> (B, S, H, W, 3) uint8
 
 
+Span = tuple[int, int]  # an episode's steps first..last, inclusive
+
+
+def check_spans(spans: dict[str, list[Span]], num_steps: dict[str, int]) -> dict[str, list[Span]]:
+    """Each selected episode's spans as sorted (first, last) int pairs inside it, none overlapping."""
+    checked = {}
+    for episode_id, n in num_steps.items():
+        found = sorted((int(s), int(e)) for s, e in spans.get(episode_id, ()))
+        if not found:
+            raise ZsbrError(f"episode {episode_id!r} is selected but has no span to train on")
+        for (s, e), (next_s, _) in zip(found, found[1:] + [(n, n)]):
+            if not 0 <= s <= e < n or e >= next_s:
+                raise ZsbrError(
+                    f"episode {episode_id!r}: span {s}..{e} is not inside its {n} steps, or overlaps the next "
+                    f"(spans {found})"
+                )
+        checked[episode_id] = found
+    return checked
+
+
 class Chunk:
-    """Episodes laid end to end; `starts` are the rows that start a sequence (every row by default)."""
+    """Episodes laid end to end; `starts` are the rows that start a sequence (every row by default,
+    or the chosen steps, or every step of `spans`); `last_row` is the last row a sequence started at
+    each row may read (its episode's last, or its span's), beyond which it is padded."""
 
     def __init__(
         self,
@@ -38,6 +66,7 @@ class Chunk:
         obs_keys: tuple[str, ...],
         normalizer: ObsNormalizer,
         starts: dict[str, np.ndarray] | None = None,
+        spans: dict[str, list[Span]] | None = None,
     ):
         self.actions = np.concatenate([e.actions for e in episodes]).astype(np.float32)
         self.obs = np.concatenate(
@@ -48,12 +77,19 @@ class Chunk:
         ).astype(np.float32)
         self.images = {c: np.concatenate([e.images[c] for e in episodes]) for c in episodes[0].images}
         lengths = np.array([e.num_steps for e in episodes])
-        # the last row of each row's episode, for padding
-        self.episode_last = np.repeat(np.cumsum(lengths) - 1, lengths)
-        if starts is None:
+        offsets = np.cumsum(lengths) - lengths
+        # the last row of each row's episode (or span), for padding
+        self.last_row = np.repeat(np.cumsum(lengths) - 1, lengths)
+        if spans is not None:
+            rows = []
+            for o, e in zip(offsets, episodes):
+                for first, last in spans[e.episode_id]:
+                    rows.append(np.arange(o + first, o + last + 1))
+                    self.last_row[o + first : o + last + 1] = o + last
+            self.starts = np.concatenate(rows).astype(np.int64)
+        elif starts is None:
             self.starts = np.arange(len(self.actions))
         else:
-            offsets = np.cumsum(lengths) - lengths
             self.starts = np.concatenate([o + starts[e.episode_id] for o, e in zip(offsets, episodes)]).astype(np.int64)
 
     def __len__(self) -> int:
@@ -61,14 +97,15 @@ class Chunk:
 
     def batch(self, starts: np.ndarray, seq_length: int) -> Batch:
         wanted = starts[:, None] + np.arange(seq_length)[None, :]
-        last = self.episode_last[starts][:, None]
+        last = self.last_row[starts][:, None]
         rows = np.minimum(wanted, last)
         return Batch(self.obs[rows], self.actions[rows], wanted <= last, {c: v[rows] for c, v in self.images.items()})
 
 
 class SequenceDataset:
     """The selected episodes of one dataset as shuffled batches of padded sequences; `starts`
-    (episode -> sorted step indices) restricts where sequences start."""
+    (episode -> sorted step indices) restricts where sequences start, `spans` (episode -> its
+    (first, last) steps) where they start and end."""
 
     def __init__(
         self,
@@ -78,10 +115,14 @@ class SequenceDataset:
         batch_size: int,
         max_resident_steps: int,
         starts: dict[str, list[int]] | None = None,
+        spans: dict[str, list[Span]] | None = None,
     ):
+        if starts is not None and spans is not None:
+            raise ZsbrError("a selection gives sequence starts or spans, not both")
         self.reader = reader
         self.num_steps = dict(num_steps)
         self.starts = None if starts is None else {e: np.asarray(starts[e], dtype=np.int64) for e in self.num_steps}
+        self.spans = None if spans is None else check_spans(spans, self.num_steps)
         self.seq_length = seq_length
         self.batch_size = batch_size
         self.max_resident_steps = max_resident_steps
@@ -102,6 +143,8 @@ class SequenceDataset:
         )
 
     def _starts_in(self, episode_id: str) -> int:
+        if self.spans is not None:
+            return sum(last - first + 1 for first, last in self.spans[episode_id])
         return self.num_steps[episode_id] if self.starts is None else len(self.starts[episode_id])
 
     @property
@@ -143,15 +186,19 @@ class SequenceDataset:
                         f"{self.reader.dataset}/{episode.episode_id}: camera {camera!r} frames are "
                         f"{episode.images[camera].shape[1:]}, other episodes' {shape}; one image size per camera"
                     )
-        return Chunk(episodes, self.reader.obs_keys, self.normalizer, self.starts)
+        return Chunk(episodes, self.reader.obs_keys, self.normalizer, self.starts, self.spans)
 
     def moments(self) -> dict[str, Moments]:
-        """Per obs key, the moments over every selected step (one streamed pass)."""
+        """Per obs key, the moments over every selected step (one streamed pass): the steps of the
+        selected episodes, or of their spans."""
         merged: dict[str, Moments] = {}
         for episode_ids in self._plan(sorted(self.num_steps)):
             for episode in self.reader.read(episode_ids, self.num_steps, images=False):
+                rows = slice(None)
+                if self.spans is not None:
+                    rows = np.concatenate([np.arange(s, e + 1) for s, e in self.spans[episode.episode_id]])
                 for key, values in episode.obs.items():
-                    m = Moments.of(values)
+                    m = Moments.of(values[rows])
                     merged[key] = merged[key].merge(m) if key in merged else m
         return merged
 

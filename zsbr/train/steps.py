@@ -1,5 +1,6 @@
 """Read the chosen observation and action columns of chosen episodes from the steps Parquet,
-and, for image policies, the chosen cameras' frames from the frames Parquet.
+and, for image policies, the chosen cameras' frames from the frames Parquet; and the simulator's
+stage labels (the bool columns stage_<name> of generated datasets) for the oracle selection.
 
 Filters on dataset and episode_id (and camera) are pushed down to the Parquet scans, so only the
 row groups holding the selected episodes are decoded, and only the needed columns.
@@ -14,11 +15,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.dataset as pads
+import pyarrow.parquet as pq
 
 from zsbr.errors import ZsbrError
 from zsbr.storage.warehouse import Warehouse
 
 OBS_PREFIX = "obs_"
+STAGE_PREFIX = "stage_"
 
 
 @dataclass
@@ -164,3 +167,52 @@ class StepsReader:
         table, rows = self._frame_rows(episode_ids, num_steps, columns=["image"])
         blobs = table.column("image").to_pylist()
         return {key: np.stack([decode_image(blobs[i]) for i in picked]) for key, picked in rows.items()}
+
+
+def stage_names(warehouse: Warehouse, dataset: str) -> set[str]:
+    """The stages any of the dataset's steps files labels (its stage_<name> columns)."""
+    files = warehouse.source_files("steps", dataset)
+    return {
+        name[len(STAGE_PREFIX) :] for f in files for name in pq.read_schema(f).names if name.startswith(STAGE_PREFIX)
+    }
+
+
+def read_stages(
+    warehouse: Warehouse, dataset: str, num_steps: dict[str, int], names: dict[str, tuple[str, ...]]
+) -> dict[str, dict[str, np.ndarray]]:
+    """Episode -> stage name -> (T,) bool: the stages names[episode] of each episode of
+    `num_steps`, every step labelled (a step without a label is refused)."""
+    files = [str(f) for f in warehouse.source_files("steps", dataset)]
+    wanted = sorted({STAGE_PREFIX + n for stages in names.values() for n in stages})
+    if not files or not num_steps:
+        return {}
+    schema = pa.unify_schemas([pq.read_schema(f) for f in files])  # a mixed dataset's files label different stages
+    missing = [c for c in wanted if c not in schema.names]
+    if missing:
+        raise ZsbrError(f"dataset {dataset!r} has no steps column(s) {missing}: its stages are not labelled")
+    filter_ = (pads.field("dataset") == dataset) & pads.field("episode_id").isin(list(num_steps))
+    table = pads.dataset(files, schema=schema, format="parquet").to_table(
+        columns=["episode_id", "step_index", *wanted], filter=filter_
+    )
+    table = table.sort_by([("episode_id", "ascending"), ("step_index", "ascending")])
+    ids = table.column("episode_id").to_numpy(zero_copy_only=False)
+    step_index = table.column("step_index").to_numpy()
+    bounds = {}
+    if len(ids):
+        firsts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+        bounds = {ids[s]: (int(s), int(e)) for s, e in zip(firsts, np.r_[firsts[1:], len(ids)])}
+    found = {}
+    for episode_id, n in num_steps.items():
+        start, end = bounds.get(episode_id, (0, 0))
+        if end - start != n or not np.array_equal(step_index[start:end], np.arange(n)):
+            raise ZsbrError(f"{dataset}/{episode_id}: steps.parquet holds {end - start} steps, episodes says {n}")
+        stages = {}
+        for name in names[episode_id]:
+            column = table.column(STAGE_PREFIX + name).slice(start, n).combine_chunks()
+            if column.null_count:
+                raise ZsbrError(
+                    f"{dataset}/{episode_id}: {column.null_count} of its steps have no {STAGE_PREFIX}{name} label"
+                )
+            stages[name] = column.to_numpy(zero_copy_only=False).astype(bool)
+        found[episode_id] = stages
+    return found

@@ -84,8 +84,8 @@ def _select(warehouse: Warehouse, method) -> Selection:
 
 
 def _trained_on(selection: dict) -> tuple:
-    """What must not change under a resumed run: the episodes (and task data episodes) it trains on."""
-    return selection["episode_ids"], (selection.get("task_data") or {}).get("episode_ids")
+    """What must not change under a resumed run: the episodes (and task data episodes, and spans) it trains on."""
+    return selection["episode_ids"], (selection.get("task_data") or {}).get("episode_ids"), selection.get("spans")
 
 
 def _sequences(warehouse: Warehouse, config: TrainConfig, selection: Selection, batch_size: int) -> SequenceDataset:
@@ -97,6 +97,7 @@ def _sequences(warehouse: Warehouse, config: TrainConfig, selection: Selection, 
         batch_size,
         config.data.max_resident_steps,
         selection.starts,
+        selection.spans,
     )
 
 
@@ -172,7 +173,7 @@ def resume(
         raise ZsbrError(
             f"--resume {out}: the {config.selection} selection of {config.dataset!r} is now "
             f"{len(selection.episode_ids)} episodes, not the {len(started_with['episode_ids'])} the run started on "
-            "(or its task data changed); start a new run"
+            "(or its task data or spans changed); start a new run"
         )
     data = _dataset(warehouse, config, selection)
     data.normalizer = ckpt.normalizer
@@ -297,6 +298,8 @@ def _write_summary(
         "wall_s": round(seconds, 2),  # this invocation's: a resumed run counts from the resume
         "steps_per_s": round(steps_done / seconds, 3),
     }
+    if selection.segments:
+        summary["segments"] = {k: v for k, v in selection.segments.items() if k != "failure_parts"}
     if selection.behavior_retrieval:
         found = selection.behavior_retrieval
         summary["behavior_retrieval"] = {
