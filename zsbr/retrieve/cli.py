@@ -1,5 +1,5 @@
 """`zsbr task add|list|show|remove`, `zsbr sequence add|list|show|remove`, `zsbr retrieve TASK
---dataset D` (or a sequence), `zsbr report TASK --dataset D`."""
+--dataset D` (or a sequence), `zsbr report TASK --dataset D` (or a sequence)."""
 
 from __future__ import annotations
 
@@ -112,11 +112,18 @@ def register(subparsers, common) -> None:
     report = subparsers.add_parser(
         "report", parents=[common], help="write an HTML page to inspect a retrieval (or a search: --search)"
     )
-    report.add_argument("task", nargs="?", help="the task whose retrieval on --dataset to show")
+    report.add_argument(
+        "task", nargs="?", help="the task whose retrieval on --dataset to show (or a sequence: its sub-goal spans)"
+    )
     report.add_argument("--dataset", help="the dataset retrieved from (with TASK)")
     report.add_argument("--search", metavar="SEARCH_ID", help="show this search's hits instead (searches.search_id)")
     report.add_argument("--out", required=True, help="HTML file to write")
-    report.add_argument("--gallery", type=int, default=6, help="episodes shown at each end of the margin order")
+    report.add_argument(
+        "--gallery",
+        type=int,
+        default=6,
+        help="episodes shown at each end of the margin order (a sequence: of how far episodes got)",
+    )
     report.set_defaults(func=run_report)
 
 
@@ -205,6 +212,8 @@ def run_retrieve(args) -> int:
 
 def run_report(args) -> int:
     from zsbr.retrieve.report import write_report
+    from zsbr.retrieve.report_time import write_sequence_report
+    from zsbr.retrieve.sequences import find_sequence
 
     if (args.search is None) == (args.task is None) or (args.task is not None) != (args.dataset is not None):
         raise ZsbrError("zsbr report: give TASK --dataset DATASET (a retrieval) or --search SEARCH_ID (a search)")
@@ -213,6 +222,8 @@ def run_report(args) -> int:
             from zsbr.search.gallery import write_search_page
 
             path = write_search_page(con, args.search, args.out)
+        elif (sequence := find_sequence(con, args.task)) is not None:
+            path = write_sequence_report(con, sequence, args.dataset, args.out, gallery=args.gallery)
         else:
             path = write_report(con, args.task, args.dataset, args.out, gallery=args.gallery)
     print(f"wrote {path}")

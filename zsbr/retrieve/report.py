@@ -2,7 +2,9 @@
 
 The page holds the margin distribution split by ground truth (inline SVG), the metrics and
 coverage, and a gallery of the highest- and lowest-margin episodes: the scored frame with the
-chosen box drawn, and the crop CLIP saw (inline PNG). Nothing is loaded from elsewhere.
+chosen box drawn, and the crop CLIP saw (inline PNG). Where the retrieval has more than one
+cached frame per episode, the shown episodes' success curves follow (zsbr.retrieve.report_time,
+which also writes a sub-goal sequence's page). Nothing is loaded from elsewhere.
 
 Everything shown is what `zsbr retrieve` wrote: the retrievals rows (each names the frame and box
 its decision shows), the cache rows they point to, and the task as it decided them
@@ -109,12 +111,12 @@ def histogram_svg(groups: dict[str, list[float]], colors: dict[str, str], bins: 
     return "".join(parts)
 
 
-def frame_with_box(image: bytes, box_xyxy) -> tuple:
-    """(the frame, the frame drawn up to ~256 px with `box_xyxy` outlined, or as it is for None)."""
+def frame_with_box(image: bytes, box_xyxy, size: int = 256) -> tuple:
+    """(the frame, the frame drawn up to ~`size` px with `box_xyxy` outlined, or as it is for None)."""
     from PIL import Image, ImageDraw
 
     frame = Image.open(io.BytesIO(image)).convert("RGB")
-    scale = max(1, 256 // max(frame.size))  # small robot frames are drawn up to ~256 px
+    scale = max(1, size // max(frame.size))  # small robot frames are drawn up to ~size px
     big = frame.resize((frame.width * scale, frame.height * scale), Image.NEAREST)
     if box_xyxy is not None:
         x0, y0, x1, y1 = (v * scale for v in box_xyxy)
@@ -145,14 +147,25 @@ def _card(row: dict) -> str:
     )
 
 
-def page(title: str, body: str) -> str:
-    """A self-contained HTML page: the title as its heading, then `body`."""
+def page(title: str, body: str, style: str = "") -> str:
+    """A self-contained HTML page: the title as its heading, then `body` (`style`: more CSS)."""
     return f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title><style>{STYLE}</style></head>
+<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title><style>{STYLE}{style}</style></head>
 <body>
 <h1>{html.escape(title)}</h1>
 {body}</body></html>
 """
+
+
+def tiny_banner(con, keys: list[str]) -> str:
+    """The warning every page of scores from tiny random-weight models carries ('' for real models)."""
+    tiny = tiny_models(con, keys)
+    if not tiny:
+        return ""
+    return (
+        f'<p class="warning">Tiny random-weight models ({html.escape(", ".join(tiny))}): these scores are '
+        "meaningless; the page only shows that the pipeline runs.</p>"
+    )
 
 
 def html_table(rows: list[tuple[str, object]]) -> str:
@@ -166,6 +179,8 @@ def html_table(rows: list[tuple[str, object]]) -> str:
 
 def render_report(con, task_name: str, dataset: str, gallery: int = 6) -> str:
     """The HTML page of the retrieval `zsbr retrieve` last wrote for (task, dataset)."""
+    from zsbr.retrieve.report_time import STYLE as TIME_STYLE
+    from zsbr.retrieve.report_time import curves_section
     from zsbr.retrieve.tasks import LIVE_TASK_NOTE, decided_task
 
     metrics = retrieval_metrics(con, task_name, dataset)
@@ -174,7 +189,7 @@ def render_report(con, task_name: str, dataset: str, gallery: int = 6) -> str:
     task, recorded = decided_task(con, task_name, dataset)
     notes = [] if recorded else [LIVE_TASK_NOTE[0].upper() + LIVE_TASK_NOTE[1:] + "."]
     decisions = con.execute(
-        "SELECT r.episode_id, r.margin, e.success_label, r.step_index FROM retrievals r LEFT JOIN episodes e "
+        "SELECT r.episode_id, r.margin, e.success_label, r.step_index, r.camera FROM retrievals r LEFT JOIN episodes e "
         "USING (dataset, episode_id) WHERE r.task = $task AND r.dataset = $dataset ORDER BY r.margin DESC NULLS LAST",
         {"task": task_name, "dataset": dataset},
     ).fetchall()
@@ -185,7 +200,7 @@ def render_report(con, task_name: str, dataset: str, gallery: int = 6) -> str:
             "gallery leaves them out. Rerun `zsbr retrieve` to show them."
         )
     groups = {"success": [], "failure": [], "unlabelled": []}
-    for _, margin, label, _ in decisions:
+    for _, margin, label, *_ in decisions:
         if margin is not None and math.isfinite(margin):
             groups[{True: "success", False: "failure", None: "unlabelled"}[label]].append(margin)
     groups = {k: v for k, v in groups.items() if v} or groups
@@ -197,15 +212,23 @@ def render_report(con, task_name: str, dataset: str, gallery: int = 6) -> str:
     rows = {r["episode_id"]: r for r in (dict(zip(columns, values)) for values in relation.fetchall())}
     highest = "".join(_card(rows[e]) for e in with_margin[:gallery] if e in rows)
     lowest = "".join(_card(rows[e]) for e in with_margin[::-1][:gallery] if e in rows)
-    tiny = tiny_models(con, [metrics["detector_key"], metrics["clip_key"]])
-    banners = (
-        [
-            f'<p class="warning">Tiny random-weight models ({html.escape(", ".join(tiny))}): these scores are '
-            "meaningless; the page only shows that the pipeline runs.</p>"
-        ]
-        if tiny
-        else []
+    cameras = sorted({d[4] for d in decisions if d[4] is not None})
+    in_order = [
+        {"episode_id": e, "margin": rows[e]["margin"], "success_label": rows[e]["success_label"]}
+        for e in with_margin
+        if e in shown and e in rows
+    ]
+    curves = curves_section(
+        con,
+        task,
+        recorded,
+        dataset,
+        metrics["detector_key"],
+        metrics["clip_key"],
+        cameras[0] if len(cameras) == 1 else None,
+        in_order,
     )
+    banners = [tiny_banner(con, [metrics["detector_key"], metrics["clip_key"]])]
     banners += [f'<p class="live">{html.escape(note)}</p>' for note in notes]
     prompts = html_table(
         [
@@ -250,15 +273,19 @@ def render_report(con, task_name: str, dataset: str, gallery: int = 6) -> str:
 <div class="gallery">{highest}</div>
 <h2>Lowest margins</h2>
 <div class="gallery">{lowest}</div>
-""",
+{curves}""",
+        TIME_STYLE if curves else "",
     )
 
 
-def write_report(con, task_name: str, dataset: str, out, gallery: int = 6) -> Path:
-    """Write the page atomically (temp file, then rename)."""
+def write_page(out, text: str) -> Path:
+    """Write a page atomically (temp file, then rename), its folder made where missing."""
     path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
-    page = render_report(con, task_name, dataset, gallery)
     with atomic_output(path) as tmp:
-        tmp.write_text(page, encoding="utf-8")
+        tmp.write_text(text, encoding="utf-8")
     return path
+
+
+def write_report(con, task_name: str, dataset: str, out, gallery: int = 6) -> Path:
+    return write_page(out, render_report(con, task_name, dataset, gallery))
