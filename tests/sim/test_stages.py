@@ -22,9 +22,13 @@ SUCCESS, FAILURE = "demo_1", "demo_0"  # sim_files: episode 1 is scripted to suc
 FAILURES = {
     # the can is carried out of bin1, never over its quadrant of bin2, and dropped on the floor
     "can_pick": (("grasped", "lifted"), ("above_bin", "in_bin"), ()),
-    # the nut is carried over the round peg and dropped onto it (at scale a few stay caught, tilted,
-    # on the peg's top: over_peg at the end instead)
-    "nut_assembly": (("grasped", "lifted", "over_peg", "on_round_peg"), ("on_square_peg",), ("on_round_peg",)),
+    # the nut is carried over the round peg and dropped onto it, never over the square one (at scale
+    # a few stay caught, tilted, on the peg's top: over_round_peg at the end instead)
+    "nut_assembly": (
+        ("grasped", "lifted", "over_round_peg", "on_round_peg"),
+        ("over_square_peg", "on_square_peg"),
+        ("on_round_peg",),
+    ),
     # the box is set down on the table beside the tray (on the way to the far side it may pass
     # over the tray: above_tray is not excluded)
     "office": (("grasped", "lifted"), ("in_tray",), ()),

@@ -5,7 +5,7 @@ own checks where it has them (robosuite's `_check_grasp`, `not_in_bin`, `on_peg`
 check, `_check_success`), never from the script's phase or intention. The registry maps a zsbr
 task name to its stage names, in the order a success reaches them, and which of them is the
 task's success: that stage is the env's `_check_success()` itself, at every state. Names after
-the success stage are other outcomes (the nut on the wrong peg), off a success's path.
+the success stage are other outcomes (the nut over and on the wrong peg), off a success's path.
 
 `lifted` is the grasp check and a height, as robosuite's staged reward counts a lift only while
 grasped: an object falling after its release is not lifted, nor is the nut that robosuite's
@@ -96,8 +96,9 @@ def _nut_assembly(env) -> dict[str, bool]:
     return {
         "grasped": grasped,
         "lifted": grasped and pos[2] >= top,  # held above on_peg's band over the table it starts on
-        "over_peg": any(near) and pos[2] >= top,
+        "over_square_peg": near[0] and pos[2] >= top,
         "on_square_peg": env.objects_on_pegs[env.nut_id],  # on_peg(nut, 0), gripper clear
+        "over_round_peg": near[1] and pos[2] >= top,
         "on_round_peg": env.on_peg(pos, 1) and _gripper_clear(env, pos),
     }
 
@@ -123,7 +124,7 @@ STAGES = {
     "can_pick": TaskStages("can_pick", ("grasped", "lifted", "above_bin", "in_bin"), "in_bin", _can_pick),
     "nut_assembly": TaskStages(
         "nut_assembly",
-        ("grasped", "lifted", "over_peg", "on_square_peg", "on_round_peg"),
+        ("grasped", "lifted", "over_square_peg", "on_square_peg", "over_round_peg", "on_round_peg"),
         "on_square_peg",
         _nut_assembly,
     ),
