@@ -8,7 +8,7 @@ A sequence's page (`zsbr report SEQUENCE --dataset D`) shows, per episode, the s
 retrieval wrote (subgoal_spans) as coloured bands on a time axis, sortable by how far the episode
 got (sequence_progress). Both are inline SVG and PNG and one small inline script: no network.
 
-The frames and their boxes are drawn by zsbr.retrieve.report.frame_with_box, the pages by its page.
+The frames and their boxes are drawn by zsbr.retrieve.pages.frame_with_box, the pages by its page.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import json
 import math
 
 from zsbr.errors import ZsbrError
-from zsbr.retrieve.report import frame_with_box, html_table, page, png_data_uri, tiny_banner, write_page
+from zsbr.retrieve.pages import frame_with_box, html_table, page, png_data_uri, tiny_banner, write_page
 
 THUMB = 96  # thumbnails are drawn up to this many pixels
 MOST_THUMBS = 16  # boundary frames shown per episode; the rest are counted

@@ -8,7 +8,7 @@ import html
 from pathlib import Path
 
 from zsbr.errors import ZsbrError
-from zsbr.retrieve.report import frame_with_box, html_table, page, png_data_uri
+from zsbr.retrieve.pages import frame_with_box, html_table, page, png_data_uri
 from zsbr.search.search import TINY_WARNING
 from zsbr.storage.atomic import atomic_output
 
