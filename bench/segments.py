@@ -13,7 +13,7 @@ and reports the seconds of each (and of its SQL step, where the curves are compu
 memory each added, and whether the written segments equal the reference: the same rule in numpy
 over the task's own `frame_scores` rows (episodes of equal length, so one [episodes, frames] array).
 
-    .venv/bin/python bench/segments.py [--frames 1000000] [--frames-per-episode 100] [--repeat 2]
+    .venv/bin/python bench/segments.py [--frames 1000000] [--frames-per-episode 100] [--repeat 2] [--vector-dtype int8]
 """
 
 from __future__ import annotations
@@ -91,11 +91,15 @@ def reference_segments(con, task: Task, frames_per_episode: int) -> set[tuple]:
     return segments
 
 
-def bench(n: int, frames_per_episode: int, repeat: int, detector, clip, work_dir: str | None) -> dict:
+def bench(
+    n: int, frames_per_episode: int, repeat: int, detector, clip, work_dir: str | None, vector_dtype: str
+) -> dict:
     with tempfile.TemporaryDirectory(prefix="zsbr_bench_segments_", dir=work_dir) as tmp:
         warehouse = Warehouse(tmp)
         began = time.perf_counter()
-        build_cache(warehouse, n, detector.model_key, clip.model_key, "fp32", frames_per_episode=frames_per_episode)
+        build_cache(
+            warehouse, n, detector.model_key, clip.model_key, vector_dtype, frames_per_episode=frames_per_episode
+        )
         build_seconds = time.perf_counter() - began
         runs = []
         for i in range(repeat):
@@ -132,6 +136,7 @@ def bench(n: int, frames_per_episode: int, repeat: int, detector, clip, work_dir
     }
     return {
         "frames": n,
+        "vector_dtype": vector_dtype,
         "frames_per_episode": frames_per_episode,
         "episodes": n // frames_per_episode,
         "build_seconds": build_seconds,
@@ -152,7 +157,8 @@ def report(results: list[dict]) -> str:
     for result in results:
         for unit, best in result["best"].items():
             lines.append(
-                f"| {result['frames']:,} ({result['episodes']:,} x {result['frames_per_episode']}) | {unit} "
+                f"| {result['frames']:,} ({result['episodes']:,} x {result['frames_per_episode']}, "
+                f"{result['vector_dtype']}) | {unit} "
                 f"| {best['without_text_encoders_seconds']:.2f} s | {best['sql_seconds']:.2f} s "
                 f"| {best['peak_added_mb']:.0f} MB | {best['count_segments']:,} "
                 f"| {best.get('segments_equal_reference', '-')} |"
@@ -166,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", default="100000", help="cache sizes, comma-separated")
     parser.add_argument("--frames-per-episode", type=int, default=100, help="cached frames per episode")
     parser.add_argument("--repeat", type=int, default=2, help="new tasks of each unit timed per size (best reported)")
+    parser.add_argument("--vector-dtype", default="fp32", help="the cache's storage dtype: fp32 | fp16 | int8")
     parser.add_argument("--work-dir", default=None, help="where the caches are built (default: the system temp dir)")
     parser.add_argument(
         "--models",
@@ -182,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     detector, clip = load_detector(str(models / "owlvit")), load_clip(str(models / "clip"))
     load_at_start = os.getloadavg()
     results = [
-        bench(int(n), args.frames_per_episode, args.repeat, detector, clip, args.work_dir)
+        bench(int(n), args.frames_per_episode, args.repeat, detector, clip, args.work_dir, args.vector_dtype)
         for n in args.frames.split(",")
     ]
     load = os.getloadavg()

@@ -30,7 +30,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from tests.export.conftest import file_hashes, sha256
-from tests.export.helpers import contents
+from tests.export.helpers import assert_refused, contents
 from tests.fixtures.cached import PEG_PROMPTS
 from tests.fixtures.ingested import ingest_file
 from tests.fixtures.lerobot import FPS, write_lerobot_v21
@@ -159,19 +159,8 @@ def _export(capsys, segmented, *argv: str, task: str = TASK) -> str:
 
 
 def _refused(capsys, segmented, argv, *phrases, out: Path | None = None, task: str = TASK, warehouse=None) -> None:
-    """Exit 2, one error line naming `phrases`; `out` not written, its folder as it was (no temporary)."""
-    folder = out.parent if out else None
-    before = sorted(p.name for p in folder.iterdir()) if folder and folder.is_dir() else None
-    root = str((warehouse or segmented.warehouse).root)
-    code = main(["export", task, *argv, "--warehouse", root])
-    err = capsys.readouterr().err
-    assert code == 2, err
-    assert len(err.strip().splitlines()) == 1 and err.startswith("zsbr: error:"), err
-    for phrase in phrases:
-        assert phrase in err, err
-    if folder:
-        assert (sorted(p.name for p in folder.iterdir()) if folder.is_dir() else None) == before
-        assert not out.exists()
+    """helpers.assert_refused, watching `out` (not written; its folder as it was, no temporary)."""
+    assert_refused(capsys, segmented, argv, *phrases, watch=(out,) if out else (), task=task, warehouse=warehouse)
 
 
 def _order(rows: list[dict]) -> list[dict]:
@@ -378,31 +367,9 @@ def test_parquet_has_one_row_per_segment(segmented, tmp_path, capsys):
     table = pq.read_table(out)
     rows = _order(segmented.segments())
     found = table.to_pylist()
-    assert [
-        (
-            r["episode_id"],
-            r["segment_index"],
-            r["start_step"],
-            r["end_step"],
-            r["count_frames"],
-            r["camera"],
-            r["detector_key"],
-            r["clip_key"],
-        )
-        for r in found
-    ] == [
-        (
-            r["episode_id"],
-            r["segment_index"],
-            r["start_step"],
-            r["end_step"],
-            r["count_frames"],
-            r["camera"],
-            r["detector_key"],
-            r["clip_key"],
-        )
-        for r in rows
-    ]
+    columns = ("episode_id", "segment_index", "start_step", "end_step", "count_frames", "camera", "detector_key")
+    columns += ("clip_key",)
+    assert [[r[c] for c in columns] for r in found] == [[r[c] for c in columns] for r in rows]
     assert [r["score"] for r in found] == pytest.approx([r["score"] for r in rows])
     assert [(r["from_frame_index"], r["to_frame_index"]) for r in found] == [
         (r["start_step"], r["end_step"] + 1) for r in rows

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from tests.fixtures.models import tower_passes
 from zsbr.retrieve.prompts import embed_prompts, embed_task_prompts
 from zsbr.retrieve.retrieve import RetrieveConfig, retrieve
 from zsbr.retrieve.tasks import Task, add_task
@@ -74,17 +75,7 @@ def test_a_role_with_a_prompt_not_yet_embedded_has_no_query(con, tiny, tiny_mode
 
 def test_a_new_task_runs_text_encoders_only_and_only_once(con, tiny, tiny_models):
     detector, clip = tiny["owlvit"], tiny["clip"]
-    passes = {"image": 0, "text": 0}
-    towers = {
-        "image": [detector.model.owlvit.vision_model, clip.model.vision_model],
-        "text": [detector.model.owlvit.text_model, clip.model.text_model],
-    }
-    hooks = [
-        module.register_forward_hook(lambda *_, side=side: passes.__setitem__(side, passes[side] + 1))
-        for side, modules in towers.items()
-        for module in modules
-    ]
-    try:
+    with tower_passes(detector, clip) as passes:
         task = Task(
             "fresh",
             ("a gripper",),
@@ -99,6 +90,3 @@ def test_a_new_task_runs_text_encoders_only_and_only_once(con, tiny, tiny_models
         assert passes == {"image": 0, "text": 2} and first.count_prompts_embedded == 3
         second = retrieve(con, task, RetrieveConfig("fresh", "demo", skip_incomplete=True), detector, clip)
         assert passes == {"image": 0, "text": 2} and second.count_prompts_embedded == 0
-    finally:
-        for hook in hooks:
-            hook.remove()

@@ -9,7 +9,7 @@ import json
 import pytest
 
 from tests.fixtures.cached import PEG_PROMPTS
-from tests.fixtures.models import pair_flags
+from tests.fixtures.models import pair_flags, tower_passes
 from zsbr.cli import main
 from zsbr.retrieve.retrieve import RetrieveConfig, retrieve
 from zsbr.retrieve.tasks import Task, add_task
@@ -76,17 +76,7 @@ def test_bad_curve_settings_end_in_one_line_and_write_nothing(cached_warehouse, 
 def test_a_new_segment_task_runs_text_encoders_only(con, tiny, tiny_models):
     """Curves and segments are SQL over the cached scores: no image tower runs (forward hooks)."""
     detector, clip = tiny["owlvit"], tiny["clip"]
-    passes = {"image": 0, "text": 0}
-    towers = {
-        "image": [detector.model.owlvit.vision_model, clip.model.vision_model],
-        "text": [detector.model.owlvit.text_model, clip.model.text_model],
-    }
-    hooks = [
-        module.register_forward_hook(lambda *_, side=side: passes.__setitem__(side, passes[side] + 1))
-        for side, modules in towers.items()
-        for module in modules
-    ]
-    try:
+    with tower_passes(detector, clip) as passes:
         task = Task(
             "fresh_runs",
             ("a gripper",),
@@ -105,6 +95,3 @@ def test_a_new_segment_task_runs_text_encoders_only(con, tiny, tiny_models):
         assert con.execute("SELECT count(*) FROM segments WHERE task = 'fresh_runs'").fetchall() == [
             (summary.count_segments,)
         ]
-    finally:
-        for hook in hooks:
-            hook.remove()

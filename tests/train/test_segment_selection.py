@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from tests.train.conftest import DATASET, LENGTHS
+from tests.train.test_selection import _write_retrievals
 from zsbr.errors import ZsbrError
 from zsbr.ingest import IngestConfig, ingest_source
 from zsbr.sim.stages import task_stages
@@ -98,14 +99,10 @@ def test_a_span_epoch_starts_once_at_every_span_step_and_normalises_over_them(in
 
 
 def _write_retrieval(warehouse, task, retrieved: dict[str, bool], segments: list[tuple]):
-    """retrievals rows, and segments rows (episode_id, unit, segment_index, start_step, end_step)."""
+    """retrievals rows (test_selection's), and segments rows (episode_id, unit, segment_index, start_step, end_step)."""
+    _write_retrievals(warehouse, task, retrieved)
     con = db.connect(warehouse)
     now = dt.datetime.now(dt.UTC)
-    con.executemany(
-        "INSERT INTO retrievals (task, dataset, episode_id, margin, detected, retrieved, detector_key, clip_key, "
-        "computed_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-        [(task, DATASET, e, 0.1 if r else -0.1, True, r, "det", "clip", now) for e, r in retrieved.items()],
-    )
     con.executemany(
         "INSERT INTO segments (task, dataset, episode_id, camera, detector_key, clip_key, unit, segment_index, "
         "start_step, end_step, count_frames, score, rule, computed_at) "

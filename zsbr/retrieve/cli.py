@@ -65,15 +65,7 @@ def register(subparsers, common) -> None:
     add.add_argument("--min-frames", type=int, default=None, help="shortest segment, in cached frames (default 1)")
     add.add_argument("--replace", action="store_true", help="overwrite a user task of the same name")
     add.set_defaults(func=run_task)
-    for name, text in (
-        ("list", "list catalog and user tasks"),
-        ("show", "show one task"),
-        ("remove", "remove a user task"),
-    ):
-        parser = actions.add_parser(name, parents=[common], help=text)
-        if name != "list":
-            parser.add_argument("name")
-        parser.set_defaults(func=run_task)
+    add_name_actions(actions, common, run_task, "catalog and user tasks", "one task", "a user task")
 
     sequence = subparsers.add_parser(
         "sequence", parents=[common], help="manage sub-goal sequences (ordered tasks, aligned over each episode)"
@@ -86,15 +78,9 @@ def register(subparsers, common) -> None:
     )
     add_sequence.add_argument("--replace", action="store_true", help="overwrite a user sequence of the same name")
     add_sequence.set_defaults(func=run_sequence)
-    for name, text in (
-        ("list", "list catalog and user sequences"),
-        ("show", "show one sequence and its sub-goals"),
-        ("remove", "remove a user sequence and its spans"),
-    ):
-        parser = steps.add_parser(name, parents=[common], help=text)
-        if name != "list":
-            parser.add_argument("name")
-        parser.set_defaults(func=run_sequence)
+    add_name_actions(
+        steps, common, run_sequence, "catalog and user sequences", "one sequence and its sub-goals", "a user sequence"
+    )
 
     retrieve = subparsers.add_parser(
         "retrieve", parents=[common], help="retrieve a task's successful episodes (or a sequence's sub-goal spans)"
@@ -125,6 +111,15 @@ def register(subparsers, common) -> None:
         help="episodes shown at each end of the margin order (a sequence: of how far episodes got)",
     )
     report.set_defaults(func=run_report)
+
+
+def add_name_actions(actions, common, func, listed: str, shown: str, removed: str) -> None:
+    """The `list`, `show NAME` and `remove NAME` actions of a catalog-and-user registry."""
+    for name, text in (("list", f"list {listed}"), ("show", f"show {shown}"), ("remove", f"remove {removed}")):
+        parser = actions.add_parser(name, parents=[common], help=text)
+        if name != "list":
+            parser.add_argument("name")
+        parser.set_defaults(func=func)
 
 
 def run_task(args) -> int:

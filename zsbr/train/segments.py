@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 
@@ -34,7 +33,7 @@ from zsbr.errors import ZsbrError
 from zsbr.retrieve.decisions import read_decisions
 from zsbr.storage import db
 from zsbr.storage.warehouse import Warehouse
-from zsbr.train.selection import Selection, dataset_episodes, of_episodes, retrieval_quality
+from zsbr.train.selection import ChosenSelection, Selection, dataset_episodes, of_episodes, retrieval_quality
 from zsbr.train.steps import STAGE_PREFIX, read_stages, stage_names
 
 _SEGMENTS_SQL = """
@@ -44,24 +43,9 @@ ORDER BY episode_id, start_step
 """
 
 
-class SpanSelection:
-    """A training method that trains on spans of the run's dataset: nothing to prepare before the
-    run or to keep beside it; `select` gives the Selection with its `spans`."""
-
-    def __init__(self, config):
-        self.config = config
-
-    def prepare(self, warehouse: Warehouse, progress: bool) -> None:
-        """Nothing to do before the run directory is written."""
-
-    def restore(self, run: Path) -> None:
-        """Nothing to read back: the spans are chosen again (and checked against selection.json)."""
-
-    def save(self, run: Path) -> None:
-        """Nothing to keep beside the run but its selection.json."""
-
-    def select(self, warehouse: Warehouse) -> Selection:
-        raise NotImplementedError
+class SpanSelection(ChosenSelection):
+    """A training method that trains on spans of the run's dataset: `select` gives the Selection
+    with its `spans` (chosen again on a resume, and checked against selection.json)."""
 
 
 def _with_spans(

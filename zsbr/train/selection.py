@@ -125,9 +125,9 @@ def select(warehouse: Warehouse, dataset: str, selection: str, task: str | None 
     return of_episodes(dataset, selection, episodes, chosen, task, retrieval)
 
 
-class EpisodeSelection:
-    """A training method that trains on whole episodes of the run's dataset, which `choose` picks:
-    nothing to prepare before the run or to keep beside it (see zsbr.train.methods)."""
+class ChosenSelection:
+    """A training method whose `select` alone decides what the run trains on: nothing to prepare
+    before the run or to keep beside it (see zsbr.train.methods)."""
 
     def __init__(self, config):
         self.config = config
@@ -136,10 +136,17 @@ class EpisodeSelection:
         """Nothing to do before the run directory is written."""
 
     def restore(self, run: Path) -> None:
-        """Nothing to read back from a resumed run: the episodes are chosen again (and checked)."""
+        """Nothing to read back from a resumed run: the selection is made again (and checked)."""
 
     def save(self, run: Path) -> None:
         """Nothing to keep beside the run but its selection.json."""
+
+    def select(self, warehouse: Warehouse) -> Selection:
+        raise NotImplementedError
+
+
+class EpisodeSelection(ChosenSelection):
+    """A training method that trains on whole episodes of the run's dataset, which `choose` picks."""
 
     def select(self, warehouse: Warehouse) -> Selection:
         return select(warehouse, self.config.dataset, self.config.selection, self.config.task)
