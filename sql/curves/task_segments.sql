@@ -10,20 +10,24 @@
 -- and the curve settings that cut it (zsbr.retrieve.tasks.Task.curve_rule spells it the same).
 -- `zsbr retrieve TASK --unit segment|prefix` writes these rows to the segments table.
 CREATE OR REPLACE VIEW task_segments AS
-WITH complete AS (
+WITH framed AS (
     SELECT
         curves.*,
         lag(curves.is_on) OVER (
             PARTITION BY curves.task, curves.detector_key, curves.clip_key, curves.dataset, curves.episode_id,
                 curves.camera
             ORDER BY curves.step_index
-        ) AS was_on
+        ) AS was_on,
+        -- task_episode_curves.is_complete, without the ranks that view computes for its trend
+        bool_or(curves.is_embed_missing) OVER (
+            PARTITION BY curves.task, curves.detector_key, curves.clip_key, curves.dataset, curves.episode_id,
+                curves.camera
+        ) AS is_incomplete
     FROM task_frame_curves AS curves
-    SEMI JOIN task_episode_curves AS episodes
-        ON episodes.is_complete
-        AND episodes.task = curves.task AND episodes.detector_key = curves.detector_key
-        AND episodes.clip_key = curves.clip_key AND episodes.dataset = curves.dataset
-        AND episodes.episode_id = curves.episode_id AND episodes.camera = curves.camera
+),
+
+complete AS (
+    SELECT * FROM framed WHERE NOT is_incomplete
 ),
 
 runs AS (
