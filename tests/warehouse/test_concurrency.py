@@ -118,9 +118,10 @@ def test_reads_during_an_embed_answer_at_once_and_see_it_grow(warehouse, tiny_mo
     values = reader.values
     assert values == sorted(values) and len(set(values)) >= 3  # commits show up as they happen
     # A zsbr read waits out commits only. While the raw DuckDB connections above compete too (three
-    # processes taking turns at one file), single reads waited up to 4.3-5.4 s on an idle 2-core
-    # host (2026-12-23), otherwise ~0.05 s: the bound leaves room for that, not for a stalled reader.
-    assert max(r["seconds"] for r in reader.readings) < 10
+    # processes taking turns at one file), single reads took up to 0.41-0.50 s on an idle 2-core
+    # host once the embed left gaps between its commits (2026-12-24); without the gaps up to 5.0 s,
+    # and on a faster CI host the reader got in at none of the 180 commits.
+    assert max(r["seconds"] for r in reader.readings) < 3
     assert_cache_equals(ingested, expected)
 
 

@@ -21,6 +21,9 @@ from zsbr.storage import cache, db
 from zsbr.storage.warehouse import Warehouse
 
 MAX_QUEUED_BATCHES = 4  # the runner waits when this many batches wait for a commit (bounded memory)
+# Between two commits the file stays free this long, so that processes waiting to read it get in:
+# a fast embed otherwise commits back to back and starves them (a reader saw none of 180 commits).
+READER_GAP_S = 2 * db.RETRY_CAP_S
 _DONE = object()
 
 
@@ -75,6 +78,7 @@ class CacheWriter:
                     self._error = error
             if any(item is _DONE for item in items):
                 return
+            time.sleep(READER_GAP_S)
 
     def _commit(self, batches: list[tuple[EmbedRows, int]]) -> None:
         tables: dict[str, pa.Table] = {}

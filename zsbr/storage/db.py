@@ -146,6 +146,11 @@ def open_writer(warehouse: Warehouse) -> duckdb.DuckDBPyConnection:
     return con
 
 
+# A waiter retries at least this often: a file lock has no queue, so a waiter gets in only by
+# trying inside the short gap a busy writer leaves between two commits (zsbr.embed.writer).
+RETRY_CAP_S = 0.02
+
+
 def _open(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
     """duckdb.connect, waiting (with a notice on stderr) while another process holds the file.
 
@@ -188,7 +193,7 @@ def _open(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
             log.warning(f"zsbr: waiting to {mode} {path} ({holder}), up to {timeout:.0f} s")
             announced = True
         time.sleep(delay * (0.5 + random.random()))  # jitter: two waiters do not retry in step
-        delay = min(delay * 2, 0.2)
+        delay = min(delay * 2, RETRY_CAP_S)
 
 
 def open_read_only_file(path: Path) -> duckdb.DuckDBPyConnection:
