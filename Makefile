@@ -37,14 +37,25 @@ lint: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-# The whole suite (what CI runs), after the lint; pytest prints its 20 slowest tests (pyproject's
-# addopts). pytest's exit code 5 (no test collected) fails the target too.
+# The whole suite (what CI runs), after the lint, in two passes: all but the tests marked serial on
+# PYTEST_WORKERS pytest-xdist workers, a test file to a worker (tests/conftest.py orders the files),
+# then the serial ones (bounds on time or memory, racing processes) alone. Each pass prints its 20
+# slowest tests (pyproject's addopts); the target fails when either pass fails, and pytest's exit
+# code 5 (no test collected) fails it too.
+PYTEST_WORKERS ?= 2
+PARALLEL := -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder
 test: install system-deps lint
-	$(VENV)/bin/pytest -q
+	status=0; \
+	$(VENV)/bin/pytest -q $(PARALLEL) -m "not serial" || status=$$?; \
+	$(VENV)/bin/pytest -q -m serial || status=$$?; \
+	exit $$status
 
 # For developers: the suite less the tests marked slow (each over ~10 s on the 2-core host).
 test-fast: install system-deps
-	$(VENV)/bin/pytest -m "not slow" -q
+	status=0; \
+	$(VENV)/bin/pytest -q $(PARALLEL) -m "not slow and not serial" || status=$$?; \
+	$(VENV)/bin/pytest -q -m "serial and not slow" || status=$$?; \
+	exit $$status
 
 # `make ingest embed`: the user's whole batch run over jobs/ingest.toml and jobs/embed.toml.
 ingest: install

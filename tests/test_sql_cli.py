@@ -6,15 +6,13 @@ import pytest
 
 from tests.embed.helpers import rows
 from zsbr.cli import main
-from zsbr.embed import run_embed
 
 CACHE_COUNTS = "SELECT (SELECT count(*) FROM boxes), (SELECT count(*) FROM crops), (SELECT count(*) FROM frame_embeds)"
 
 
 @pytest.fixture
-def cached(ingested, tiny_config):
-    run_embed(ingested, tiny_config(), progress=False)
-    return ingested
+def cached(embedded):
+    return embedded  # `ingested` after run_embed(ingested, tiny_config())
 
 
 @pytest.mark.parametrize(

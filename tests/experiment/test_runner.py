@@ -21,12 +21,29 @@ from zsbr.train import run_dir
 pytestmark = pytest.mark.sim  # its cells evaluate in robosuite
 
 PAPER = Path(__file__).resolve().parents[2] / "jobs" / "experiments" / "paper.toml"
-TRAIN_CONFIG = PAPER.parent.parent / "train" / "bc_rnn_gmm_short.toml"
+# jobs/train/bc_rnn_gmm_short.toml (which the smoke preset trains) with a 32-unit LSTM instead of
+# 400 units: what the one-cell runs check (a killed run resumes to the uninterrupted weights, a run
+# of another spec is refused) does not depend on the network's size, and 400 steps of the full
+# network took ~0.2-0.5 s each, most of the resume test's 3-7 minutes.
+SMALL_TRAIN_CONFIG = """
+[data]
+normalize_obs = true
 
-ONE_CELL = f"""
+[policy]
+rnn_hidden = 32
+
+[optim]
+lr = 0.001
+
+[run]
+steps = 1000
+num_threads = 1
+"""
+
+ONE_CELL = """
 [experiment]
 name = "resume"
-train_config = "{TRAIN_CONFIG}"
+train_config = "small_bc.toml"
 
 [datasets.can_pick]
 task = "can_pick"
@@ -35,14 +52,22 @@ task = "can_pick"
 title = "one row"
 columns = ["success"]
 groups = ["can_pick"]
-rows = [{{ name = "all", method = "all" }}]
+rows = [{ name = "all", method = "all" }]
 
 [presets.small]
-episodes = {{ can_pick = 3 }}
+episodes = { can_pick = 3 }
 steps = 400
 trials = 1
 horizon = 5
 """
+
+
+def _one_cell(tmp_path: Path, steps: int = 400) -> Path:
+    """The one-cell experiment file (its small train config beside it) with the preset's steps."""
+    (tmp_path / "small_bc.toml").write_text(SMALL_TRAIN_CONFIG)
+    path = tmp_path / "one.toml"
+    path.write_text(ONE_CELL.replace("steps = 400", f"steps = {steps}"))
+    return path
 
 
 def _folders(tmp_path: Path, runs: str = "runs") -> list[str]:
@@ -120,8 +145,7 @@ def test_smoke_preset_writes_every_table_and_row_and_marks_tiny(tmp_path, capsys
 
 @pytest.mark.slow
 def test_a_killed_run_resumes_to_the_uninterrupted_weights(tmp_path):
-    path = tmp_path / "one.toml"
-    path.write_text(ONE_CELL)
+    path = _one_cell(tmp_path)
     child = subprocess.Popen(
         zsbr_command("experiment", str(path), "--preset", "small", *_folders(tmp_path)),
         cwd=tmp_path,
@@ -143,10 +167,9 @@ def test_a_killed_run_resumes_to_the_uninterrupted_weights(tmp_path):
 
 
 def test_a_run_made_with_another_spec_is_not_reused(tmp_path, capsys):
-    path = tmp_path / "one.toml"
-    path.write_text(ONE_CELL.replace("steps = 400", "steps = 3"))
+    path = _one_cell(tmp_path, steps=3)
     assert main(["experiment", str(path), "--preset", "small", *_folders(tmp_path)]) == 0
-    path.write_text(ONE_CELL.replace("steps = 400", "steps = 4"))
+    _one_cell(tmp_path, steps=4)
     assert main(["experiment", str(path), "--preset", "small", *_folders(tmp_path)]) == 2
     run = tmp_path / "runs" / "resume" / "small" / "t" / "can_pick" / "all" / "d0_t0"
     err = capsys.readouterr().err

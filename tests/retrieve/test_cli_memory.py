@@ -54,7 +54,7 @@ with open(sys.argv[1], "w") as report:
     report.write(f"{os.waitstatus_to_exitcode(status)} {usage.ru_maxrss} {own}")
 """
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.serial]  # a bound on peak memory: not beside other tests
 
 
 def _vectors(x: np.ndarray) -> pa.Array:

@@ -21,6 +21,9 @@ from zsbr.storage.warehouse import Warehouse
 
 pytest.importorskip("faiss", reason="the search extra (faiss-cpu) is not installed")
 
+# Processes racing each other (a search while a build runs): not beside other tests
+pytestmark = pytest.mark.serial
+
 WRITER = """
 import sys
 from tests.search import synthetic

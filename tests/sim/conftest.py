@@ -1,5 +1,5 @@
-"""Small real-simulator files, generated once per test session: two episodes per task
-(one scripted failure, one scripted success), states only."""
+"""Small real-simulator files, generated once per test run (tests/fixtures/shared.py): two
+episodes per task (one scripted failure, one scripted success), states only."""
 
 from __future__ import annotations
 
@@ -7,12 +7,16 @@ import shutil
 
 import pytest
 
+from tests.fixtures.shared import once_per_run
 from zsbr.sim.generate import GenerateConfig, generate
 
 
 @pytest.fixture(scope="session")
 def sim_files(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sim")
+    return once_per_run(tmp_path_factory, "sim", _generate)
+
+
+def _generate(root):
     configs = {
         "nut_assembly": GenerateConfig(task="nut_assembly", episodes=2, out=str(root / "nut_assembly.hdf5"), seed=3),
         "can_pick": GenerateConfig(task="can_pick", episodes=2, out=str(root / "can_pick.hdf5"), seed=3),

@@ -23,6 +23,10 @@ from zsbr.storage.warehouse import STAGING_DIR, Warehouse
 CACHE = {t: f"SELECT * FROM {t} ORDER BY ALL" for t in ("boxes", "crops", "frame_embeds")}
 COUNTS = "SELECT (SELECT count(*) FROM episodes), (SELECT count(*) FROM steps), (SELECT count(*) FROM frames)"
 
+# Processes racing each other ("finished before the others ran beside it"), a bound on a read's
+# wait: not beside other tests (`make test` runs the serial tests alone)
+pytestmark = pytest.mark.serial
+
 
 def ingest_process(warehouse, path, dataset: str) -> subprocess.Popen:
     command = zsbr_command(
