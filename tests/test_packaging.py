@@ -14,6 +14,8 @@ import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 from tests.fixtures.robomimic import write_robomimic_hdf5
 from tests.fixtures.wheel import REPO, run, user_env
 
@@ -42,6 +44,7 @@ def test_wheel_holds_the_shipped_files_and_every_package(wheel):
     assert modules - names == set()
 
 
+@pytest.mark.slow
 def test_installed_wheel_runs_the_pipeline_outside_the_repository(wheel, tmp_path):
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", venv], check=True)

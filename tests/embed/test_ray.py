@@ -44,6 +44,7 @@ def test_two_actors_write_the_local_engines_rows(ray_cluster, tiny_config, tmp_p
     assert rows(on_ray, "SELECT status, count_planned FROM embed_runs") == [("done", STRIDE_2)]
 
 
+@pytest.mark.slow
 @pytest.mark.ray
 def test_once_only_across_engines(ray_cluster, ingested, tiny_config, counter):
     first = run_embed(ingested, ray_config(tiny_config), progress=False)

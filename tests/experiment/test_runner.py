@@ -166,6 +166,7 @@ def test_a_killed_run_resumes_to_the_uninterrupted_weights(tmp_path):
     assert_same_run(tmp_path / "whole" / "resume" / "small" / "t" / "can_pick" / "all" / "d0_t0", run)
 
 
+@pytest.mark.slow
 def test_a_run_made_with_another_spec_is_not_reused(tmp_path, capsys):
     path = _one_cell(tmp_path, steps=3)
     assert main(["experiment", str(path), "--preset", "small", *_folders(tmp_path)]) == 0

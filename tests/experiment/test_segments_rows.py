@@ -95,6 +95,7 @@ horizon = 5
 """
 
 
+@pytest.mark.slow
 @pytest.mark.sim
 def test_each_new_row_trains_and_evaluates_in_a_tiny_experiment(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # the offline fallback writes its tiny models under .models/

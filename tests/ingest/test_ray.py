@@ -85,6 +85,7 @@ def test_a_multi_demo_hdf5_on_two_workers_equals_one_process(ray_cluster, tmp_pa
         np.testing.assert_array_equal(a.images["agentview"], b.images["agentview"])
 
 
+@pytest.mark.slow
 @pytest.mark.ray
 def test_a_multi_shard_rlds_split_equals_one_process(ray_cluster, tmp_path):
     directory = write_bc_z_rlds(tmp_path / "rlds", num_episodes=6, steps_per_episode=3, num_shards=2)

@@ -71,6 +71,7 @@ def recall(got: list[dict], want: list) -> float:
     return len({(h["episode_id"], h["step_index"]) for h in got} & {(e, s) for e, s, _ in want}) / len(want)
 
 
+@pytest.mark.slow
 def test_the_index_finds_what_exact_search_finds_and_sees_vectors_committed_after_it(tmp_path):
     warehouse = Warehouse(tmp_path / "w")
     written = synthetic.write(warehouse, episodes=300, steps=20, dim=32, boxes=4)
