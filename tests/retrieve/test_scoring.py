@@ -207,3 +207,27 @@ def test_best_boxes_and_lookup_equal_brute_force_in_any_order():
     for f, r, found in zip(frame_id, rank, ids):
         hit = np.flatnonzero((cached["frame_id"] == f) & (cached["rank"] == r))
         assert found == (cached["vector_id"][hit[0]] if len(hit) else -1)
+
+
+def test_batches_reduced_one_at_a_time_equal_the_whole_and_lookup_reads_batches():
+    """What score_task streams: each batch's best boxes, then the best of those, equal best_boxes
+    over all rows at once, also where a frame's boxes (and its tied logits) span two batches."""
+    rng = np.random.default_rng(5)
+    frame_id = np.repeat(np.arange(40, dtype=np.int64), 6)
+    rank = np.tile(np.arange(6, dtype=np.int32), 40)
+    logit = rng.integers(0, 2, len(frame_id)).astype(np.float32)  # ties everywhere
+    whole = best_boxes(frame_id, rank, logit)
+    for size in (1, 5, 7, 64):  # batch edges inside frames
+        parts = [
+            best_boxes(frame_id[i : i + size], rank[i : i + size], logit[i : i + size])
+            for i in range(0, len(frame_id), size)
+        ]
+        streamed = best_boxes(*(np.concatenate(column) for column in zip(*parts)))
+        for got, want in zip(streamed, whole):
+            np.testing.assert_array_equal(got, want)
+    table = pa.table({"frame_id": frame_id[::3], "rank": rank[::3], "vector_id": np.arange(80, dtype=np.int64)})
+    asked_frames, asked_ranks = np.r_[frame_id, frame_id[:5]], np.r_[rank, rank[:5]]  # pairs asked twice too
+    ids = lookup(table.to_batches(max_chunksize=7), asked_frames, asked_ranks)
+    for f, r, found in zip(asked_frames, asked_ranks, ids):
+        hit = np.flatnonzero((frame_id[::3] == f) & (rank[::3] == r))
+        assert found == (hit[0] if len(hit) else -1)

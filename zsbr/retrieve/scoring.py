@@ -11,7 +11,7 @@ the vectors are (zsbr.storage.vectors), in bounded batches, and only scalars go 
 3. the whole frame likewise, when the task can score whole frames (crop = 'whole', or
    no_detection_rule = 'whole_image').
 
-Memory: the box batches' vectors (BATCH_ROWS at a time) and a few scalars per box and frame.
+Memory: one batch of rows (BATCH_ROWS boxes or crops and their vectors) and a few scalars per frame.
 """
 
 from __future__ import annotations
@@ -96,54 +96,78 @@ def _similarities(vector_file: vectors.VectorFile, ids: np.ndarray, directions: 
     return out
 
 
-def _box_logits(con, root, params: dict, query: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(frame_id, rank, logit) of every cached candidate box, streamed in batches."""
+def _best_boxes(con, root, params: dict, query: np.ndarray) -> tuple[np.ndarray, ...]:
+    """best_boxes over every cached candidate box, streamed: each batch is reduced to its frames'
+    best boxes at once, so only a row per frame (and batch) is held, never one per box."""
     box_file = vectors.open_file(con, root, "boxes", params["detector_key"])
-    frames, ranks, logits = [], [], []
+    parts = []
     for batch in con.sql(_BOXES, params=params).to_arrow_reader(BATCH_ROWS):
         ids = batch.column("vector_id").to_numpy()
         shift = batch.column("logit_shift").to_numpy()
         scale = batch.column("logit_scale").to_numpy()
-        logits.append((box_file.dot(ids, query) + shift) * scale)
-        frames.append(batch.column("frame_id").to_numpy())
-        ranks.append(batch.column("rank").to_numpy())
-    if not frames:
-        return np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32)
-    return np.concatenate(frames), np.concatenate(ranks), np.concatenate(logits).astype(np.float32)
+        logit = ((box_file.dot(ids, query) + shift) * scale).astype(np.float32)
+        parts.append(best_boxes(batch.column("frame_id").to_numpy(), batch.column("rank").to_numpy(), logit))
+    if not parts:
+        return np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, np.int32)
+    # A frame whose boxes two batches share has a best box in each: the reduction of the
+    # batches' bests (in batch order, so that the first of equal logits still wins) is the frame's.
+    return best_boxes(*(np.concatenate(column) for column in zip(*parts)))
 
 
-def best_boxes(frame_id: np.ndarray, rank: np.ndarray, logit: np.ndarray):
+def best_boxes(frame_id: np.ndarray, rank: np.ndarray, logit: np.ndarray, count: np.ndarray | None = None):
     """Per frame: its id, the rank of its best box (the first of equal logits), that logit, and
-    its count of candidates. Boxes arrive grouped by frame (a frame's boxes are committed
-    together, frame ids in commit order); anything else is sorted first."""
+    its count of candidates (the sum of `count` when each row stands for that many boxes: a
+    batch's best). Boxes arrive grouped by frame (a frame's boxes are committed together, frame
+    ids in commit order); anything else is sorted first."""
     if len(frame_id) > 1 and not bool(np.all(frame_id[1:] >= frame_id[:-1])):
         order = np.argsort(frame_id, kind="stable")
         frame_id, rank, logit = frame_id[order], rank[order], logit[order]
+        count = None if count is None else count[order]
     if not len(frame_id):
         return frame_id, rank, logit, np.zeros(0, np.int32)
     starts = np.flatnonzero(np.r_[True, frame_id[1:] != frame_id[:-1]])
     best = np.maximum.reduceat(logit, starts)
-    counts = np.diff(np.r_[starts, len(frame_id)])
-    at_best = np.flatnonzero(logit == np.repeat(best, counts))
+    rows = np.diff(np.r_[starts, len(frame_id)])
+    at_best = np.flatnonzero(logit == np.repeat(best, rows))
     group = np.searchsorted(starts, at_best, side="right") - 1
     first = at_best[np.r_[True, group[1:] != group[:-1]]]
     if len(first) != len(starts):
         raise ZsbrError("a cached box has a logit that is not a number: the cache is damaged (zsbr check)")
+    counts = rows if count is None else np.add.reduceat(count, starts)
     return frame_id[starts], rank[first], best, counts.astype(np.int32)
 
 
-def lookup(cached: dict, frame_id: np.ndarray, rank: np.ndarray) -> np.ndarray:
-    """The vector_id of the cached row (frame_id, rank) for each pair asked; -1 where none is."""
-    if not len(cached["frame_id"]) or not len(frame_id):
-        return np.full(len(frame_id), -1, np.int64)
-    width = int(max(cached["rank"].max(), rank.max())) + 1
-    keys = cached["frame_id"].astype(np.int64) * width + cached["rank"]
-    order = np.argsort(keys, kind="stable") if not bool(np.all(keys[1:] >= keys[:-1])) else None
-    keys = keys if order is None else keys[order]
-    ids = cached["vector_id"] if order is None else cached["vector_id"][order]
-    wanted = frame_id.astype(np.int64) * width + rank
-    at = np.minimum(np.searchsorted(keys, wanted), len(keys) - 1)
-    return np.where(keys[at] == wanted, ids[at], -1)
+RANK_BITS = 16  # a lookup key is frame_id << RANK_BITS | rank; ranks are below a model's patch count
+
+
+def lookup(cached, frame_id: np.ndarray, rank: np.ndarray) -> np.ndarray:
+    """The vector_id of the cached row (frame_id, rank) for each pair asked; -1 where none is.
+
+    `cached`: record batches (or dicts of arrays) of frame_id, rank, vector_id, read one at a
+    time: what is held is the pairs asked, not the cache's rows (8 crops a frame)."""
+    if not len(frame_id):
+        return np.zeros(0, np.int64)
+    wanted, asked = np.unique(_keys(frame_id, rank), return_inverse=True)
+    found = np.full(len(wanted), -1, np.int64)
+    for batch in [cached] if isinstance(cached, dict) else cached:
+        keys = _keys(_column(batch, "frame_id"), _column(batch, "rank"))
+        if not len(keys):
+            continue
+        at = np.minimum(np.searchsorted(wanted, keys), len(wanted) - 1)
+        hit = wanted[at] == keys
+        found[at[hit]] = _column(batch, "vector_id")[hit]
+    return found[asked]
+
+
+def _column(batch, name: str) -> np.ndarray:
+    return batch[name] if isinstance(batch, dict) else batch.column(name).to_numpy()
+
+
+def _keys(frame_id: np.ndarray, rank: np.ndarray) -> np.ndarray:
+    rank = np.asarray(rank, np.int64)
+    if len(rank) and (rank.min() < 0 or rank.max() >= 1 << RANK_BITS):
+        raise ZsbrError(f"a cached rank outside 0..{(1 << RANK_BITS) - 1}: the cache is damaged (zsbr check)")
+    return (np.asarray(frame_id, np.int64) << RANK_BITS) | rank
 
 
 def score_task(con, task: str, dataset: str, camera: str, detector_key: str, clip_key: str) -> ScoredFrames:
@@ -159,14 +183,13 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
     crop, no_detection_rule = settings[0]
     query, directions = task_queries(con, task, detector_key, clip_key)
     params = {"dataset": dataset, "camera": camera, "detector_key": detector_key}
-    box_frames, box_ranks, box_logits = _box_logits(con, root, params, query)
-    frame_ids, ranks, logits, counts = best_boxes(box_frames, box_ranks, box_logits)
+    frame_ids, ranks, logits, counts = _best_boxes(con, root, params, query)
     params["clip_key"] = clip_key
-    crop_ids = lookup(con.sql(_CROPS, params=params).fetchnumpy(), frame_ids, ranks)
+    crop_ids = lookup(con.sql(_CROPS, params=params).to_arrow_reader(BATCH_ROWS), frame_ids, ranks)
     crop_sims = _similarities(vectors.open_file(con, root, "crops", clip_key), crop_ids, directions)
     if crop == "whole" or no_detection_rule == "whole_image":
-        whole = con.sql(_FRAME_EMBEDS, params={k: params[k] for k in ("dataset", "camera", "clip_key")}).fetchnumpy()
-        whole_ids = lookup(whole, frame_ids, np.zeros(len(frame_ids), np.int32))
+        whole = con.sql(_FRAME_EMBEDS, params={k: params[k] for k in ("dataset", "camera", "clip_key")})
+        whole_ids = lookup(whole.to_arrow_reader(BATCH_ROWS), frame_ids, np.zeros(len(frame_ids), np.int32))
         frame_sims = _similarities(vectors.open_file(con, root, "frame_embeds", clip_key), whole_ids, directions)
     else:
         frame_sims = np.full((len(frame_ids), 3), np.nan, np.float32)
@@ -206,7 +229,7 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
             )
     finally:
         con.unregister("zsbr_frame_scores")
-    return ScoredFrames(count_frames=len(frame_ids), count_boxes=len(box_frames))
+    return ScoredFrames(count_frames=len(frame_ids), count_boxes=int(counts.sum()))
 
 
 def score_cached(con, task: str, dataset: str | None = None) -> int:
