@@ -8,6 +8,7 @@ import json
 import re
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -178,3 +179,36 @@ def test_a_run_made_with_another_spec_is_not_reused(tmp_path, capsys):
     assert "trained with another run.steps: rerun with --force t/can_pick/all" in err
     assert main(["experiment", str(path), "--preset", "small", "--force", "t/can_pick/all", *_folders(tmp_path)]) == 0
     assert json.loads((run / run_dir.SUMMARY_FILE).read_text())["steps"] == 4
+
+
+# A runner in miniature: the runner's own pool, one worker busy for a minute; prints the worker's pid.
+BUSY_RUNNER = """
+import os, time
+from zsbr.experiment.runner import training_pool
+pool = training_pool(1)
+pool.submit(time.sleep, 60)
+print(next(iter(pool._processes)), flush=True)
+time.sleep(60)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers end with the runner on Linux only")
+def test_a_killed_runner_takes_its_training_workers_with_it():
+    runner = subprocess.Popen([sys.executable, "-c", BUSY_RUNNER], stdout=subprocess.PIPE, text=True)
+    worker = int(runner.stdout.readline())
+    time.sleep(1)  # the worker has run its initializer and taken the task
+    assert _alive(worker)
+    runner.send_signal(signal.SIGKILL)
+    runner.wait()
+    deadline = time.monotonic() + 10
+    while _alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(worker), "the training worker outlived its killed runner"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"  # a zombie has ended; only its parent's wait is missing

@@ -8,9 +8,13 @@ others: the results say which are missing, and the experiment exits non-zero.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import multiprocessing
+import os
 import shutil
+import signal
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -139,6 +143,25 @@ def run_experiment(warehouse: Warehouse, job: ExperimentJob, progress: bool = Tr
     return summary
 
 
+def training_pool(workers: int) -> ProcessPoolExecutor:
+    """The pool training runs go to: spawned processes (torch, MuJoCo and DuckDB must not be
+    forked) that end with the runner, however it ends."""
+    context = multiprocessing.get_context("spawn")
+    return ProcessPoolExecutor(workers, mp_context=context, initializer=_start_worker, initargs=(os.getpid(),))
+
+
+def _start_worker(runner: int) -> None:
+    log.show_warnings()
+    # A runner killed (SIGTERM, SIGKILL, OOM) cannot stop its workers itself, and an orphaned
+    # worker would train on for many minutes beside the rerun. Linux ends them with it; elsewhere
+    # a worker ends after its current run, when the pool's queue is gone.
+    if sys.platform.startswith("linux"):
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+        if os.getppid() != runner:  # the runner died before the line above
+            os._exit(1)
+
+
 def _train_all(warehouse: Warehouse, plan: Plan, runs: list, workers: int, progress: bool) -> list[str]:
     failed = []
     if workers == 1:
@@ -149,8 +172,7 @@ def _train_all(warehouse: Warehouse, plan: Plan, runs: list, workers: int, progr
                 failed.append(f"{run.out}: {exc}")
                 _log.error(f"experiment: {run.out}: {exc}")
         return failed
-    context = multiprocessing.get_context("spawn")  # torch, MuJoCo and DuckDB must not be forked
-    with ProcessPoolExecutor(workers, mp_context=context, initializer=log.show_warnings) as pool:
+    with training_pool(workers) as pool:
         futures = {pool.submit(stages.train_and_evaluate, str(warehouse.root), run, plan, False): run for run in runs}
         for future in as_completed(futures):
             run = futures[future]
