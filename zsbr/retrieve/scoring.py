@@ -12,6 +12,12 @@ the vectors are (zsbr.storage.vectors), in bounded batches, and only scalars go 
    no_detection_rule = 'whole_image').
 
 Memory: one batch of rows (BATCH_ROWS boxes or crops and their vectors) and a few scalars per frame.
+
+Threads: the products are matrix-vector (or [dim, 3]) over slices of a few thousand rows, bound by
+memory, where a multi-threaded BLAS gains nothing and, beside other jobs, loses most: its threads
+spin on each small call (4096 x 512 int8 rows widened and multiplied by a vector: 0.10 s per 800k
+rows on one BLAS thread, 1.65 s on two while a training job used both cores). The kernel runs BLAS
+on one thread, which also keeps its sums in the same order on every host.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
+from threadpoolctl import threadpool_limits
 
 from zsbr.errors import ZsbrError
 from zsbr.storage import db, vectors
@@ -182,17 +189,10 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
         raise ZsbrError(f"no task {task!r} (zsbr tasks list)")
     crop, no_detection_rule = settings[0]
     query, directions = task_queries(con, task, detector_key, clip_key)
-    params = {"dataset": dataset, "camera": camera, "detector_key": detector_key}
-    frame_ids, ranks, logits, counts = _best_boxes(con, root, params, query)
-    params["clip_key"] = clip_key
-    crop_ids = lookup(con.sql(_CROPS, params=params).to_arrow_reader(BATCH_ROWS), frame_ids, ranks)
-    crop_sims = _similarities(vectors.open_file(con, root, "crops", clip_key), crop_ids, directions)
-    if crop == "whole" or no_detection_rule == "whole_image":
-        whole = con.sql(_FRAME_EMBEDS, params={k: params[k] for k in ("dataset", "camera", "clip_key")})
-        whole_ids = lookup(whole.to_arrow_reader(BATCH_ROWS), frame_ids, np.zeros(len(frame_ids), np.int32))
-        frame_sims = _similarities(vectors.open_file(con, root, "frame_embeds", clip_key), whole_ids, directions)
-    else:
-        frame_sims = np.full((len(frame_ids), 3), np.nan, np.float32)
+    params = {"dataset": dataset, "camera": camera, "detector_key": detector_key, "clip_key": clip_key}
+    whole = crop == "whole" or no_detection_rule == "whole_image"
+    with threadpool_limits(limits=1, user_api="blas"):
+        frame_ids, ranks, logits, counts, crop_sims, frame_sims = _scores(con, root, params, query, directions, whole)
     scores = pa.table(
         {
             "frame_id": frame_ids,
@@ -209,7 +209,7 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
             },
         }
     )
-    keys = {"task": task, "dataset": dataset, "camera": camera, "detector_key": detector_key, "clip_key": clip_key}
+    keys = {"task": task, **params}
     con.register("zsbr_frame_scores", scores)
     try:
         with db.transaction(con):
@@ -230,6 +230,24 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
     finally:
         con.unregister("zsbr_frame_scores")
     return ScoredFrames(count_frames=len(frame_ids), count_boxes=int(counts.sum()))
+
+
+def _scores(con, root, params: dict, query: np.ndarray, directions: np.ndarray, whole: bool):
+    """Per frame: its best box (id, rank, logit, count of candidates), its crop's similarities and,
+    where `whole`, the whole frame's (else NaN)."""
+    boxes = {k: params[k] for k in ("dataset", "camera", "detector_key")}
+    frame_ids, ranks, logits, counts = _best_boxes(con, root, boxes, query)
+    crop_ids = lookup(con.sql(_CROPS, params=params).to_arrow_reader(BATCH_ROWS), frame_ids, ranks)
+    crop_sims = _similarities(vectors.open_file(con, root, "crops", params["clip_key"]), crop_ids, directions)
+    if whole:
+        frames = con.sql(_FRAME_EMBEDS, params={k: params[k] for k in ("dataset", "camera", "clip_key")})
+        whole_ids = lookup(frames.to_arrow_reader(BATCH_ROWS), frame_ids, np.zeros(len(frame_ids), np.int32))
+        frame_sims = _similarities(
+            vectors.open_file(con, root, "frame_embeds", params["clip_key"]), whole_ids, directions
+        )
+    else:
+        frame_sims = np.full((len(frame_ids), 3), np.nan, np.float32)
+    return frame_ids, ranks, logits, counts, crop_sims, frame_sims
 
 
 def score_cached(con, task: str, dataset: str | None = None) -> int:
