@@ -414,29 +414,40 @@ def report(results: list[dict], naive_per_frame: float, naive_source: str) -> st
     return "\n".join(lines)
 
 
-def figures(sizes: list[int]) -> list:
-    """The figures --baseline compares (bench/baseline.py); older revisions' JSON has the same keys."""
+def figures(sizes: list[int], dtypes: list[str]) -> list:
+    """The figures --baseline compares (bench/baseline.py), per size and vector storage; older
+    revisions' JSON has the same keys (before vector_dtype, every result was fp32)."""
 
-    def at(n, get):
+    def at(n, dtype, get):
         def value(result):
-            found = [r for r in result["results"] if r["frames"] == n and r.get("vector_dtype", "fp32") == "fp32"]
+            found = [r for r in result["results"] if r["frames"] == n and r.get("vector_dtype", "fp32") == dtype]
             return get(found[0]) if found else None
 
         return value
 
+    def less_text(r):
+        return r["best"]["end_to_end_seconds"] - r["best"]["text_encode_seconds"]
+
     return [
         row
         for n in sizes
+        for dtype in dtypes
+        for label in [f"{n:,} {dtype}"]
         for row in (
-            (f"{n:,}: end to end (s)", at(n, lambda r: r["best"]["end_to_end_seconds"]), "{:.3f}"),
+            (f"{label}: end to end (s)", at(n, dtype, lambda r: r["best"]["end_to_end_seconds"]), "{:.3f}"),
+            (f"{label}: less text encoders (s)", at(n, dtype, less_text), "{:.3f}"),
+            (f"{label}: numpy floor (s)", at(n, dtype, lambda r: r["floor_seconds"]), "{:.3f}"),
             (
-                f"{n:,}: less text encoders (s)",
-                at(n, lambda r: r["best"]["end_to_end_seconds"] - r["best"]["text_encode_seconds"]),
-                "{:.3f}",
+                f"{label}: less text encoders / floor",
+                at(n, dtype, lambda r: less_text(r) / r["floor_seconds"]),
+                "{:.1f}",
             ),
-            (f"{n:,}: numpy floor (s)", at(n, lambda r: r["floor_seconds"]), "{:.3f}"),
-            (f"{n:,}: peak memory added (MB)", at(n, lambda r: r["peak_added_mb"]), "{:.0f}"),
-            (f"{n:,}: decisions equal to floor", at(n, lambda r: r["decisions_agreeing_with_floor"]), "{:.4f}"),
+            (f"{label}: peak memory added (MB)", at(n, dtype, lambda r: r["peak_added_mb"]), "{:.0f}"),
+            (
+                f"{label}: decisions equal to floor",
+                at(n, dtype, lambda r: r["decisions_agreeing_with_floor"]),
+                "{:.4f}",
+            ),
         )
     ]
 
@@ -457,7 +468,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     sizes = [int(x) for x in args.frames.split(",")]
     if args.baseline:
-        return compare_args(__file__, args, argv, figures(sizes), "bench/out/retrieve.json")
+        return compare_args(
+            __file__, args, argv, figures(sizes, args.vector_dtype.split(",")), "bench/out/retrieve.json"
+        )
     from zsbr.models import load_clip, load_detector
     from zsbr.models.tiny import write_random_models
 
