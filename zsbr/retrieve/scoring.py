@@ -13,11 +13,6 @@ the vectors are (zsbr.storage.vectors), in bounded batches, and only scalars go 
 
 Memory: one batch of rows (BATCH_ROWS boxes or crops and their vectors) and a few scalars per frame.
 
-Threads: the products are matrix-vector (or [dim, 3]) over slices of a few thousand rows, bound by
-memory, where a multi-threaded BLAS gains nothing and, beside other jobs, loses most: its threads
-spin on each small call (4096 x 512 int8 rows widened and multiplied by a vector: 0.10 s per 800k
-rows on one BLAS thread, 1.65 s on two while a training job used both cores). The kernel runs BLAS
-on one thread, which also keeps its sums in the same order on every host.
 """
 
 from __future__ import annotations
@@ -26,7 +21,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
-from threadpoolctl import threadpool_limits
 
 from zsbr.errors import ZsbrError
 from zsbr.storage import db, vectors
@@ -191,8 +185,7 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
     query, directions = task_queries(con, task, detector_key, clip_key)
     params = {"dataset": dataset, "camera": camera, "detector_key": detector_key, "clip_key": clip_key}
     whole = crop == "whole" or no_detection_rule == "whole_image"
-    with threadpool_limits(limits=1, user_api="blas"):
-        frame_ids, ranks, logits, counts, crop_sims, frame_sims = _scores(con, root, params, query, directions, whole)
+    frame_ids, ranks, logits, counts, crop_sims, frame_sims = _scores(con, root, params, query, directions, whole)
     scores = pa.table(
         {
             "frame_id": frame_ids,

@@ -14,10 +14,17 @@ commits the rows, how many rows are committed. So:
 
 Scoring reads these maps at memory speed (numpy over the page cache), where the same vectors in
 DuckDB list columns stream at a tenth of it (bench/README.md, "The cache at scale").
+
+Products run BLAS on one thread: they are matrix-vector (or [dim, 3]) over slices of a few
+thousand rows, bound by memory, where a multi-threaded BLAS gains nothing and, beside other jobs,
+loses most, its threads spinning on each small call (800k int8 rows widened and multiplied by a
+vector 4,096 at a time: 0.10 s on one OpenBLAS thread, 1.65 s on two while a training job used
+both cores). One thread also sums in the same order on every host.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import mmap
 import os
@@ -26,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+from threadpoolctl import ThreadpoolController
 
 from zsbr.errors import ZsbrError
 
@@ -195,7 +203,8 @@ class VectorFile:
                 )
                 block = mapped.reshape(-1, self.row_bytes)
                 block = block if consecutive else block[ids - low]
-                out = self._product(block, matrix)
+                with _blas().limit(limits=1, user_api="blas"):
+                    out = self._product(block, matrix)
                 del mapped, block
             finally:
                 span.close()
@@ -221,6 +230,11 @@ class VectorFile:
                 values = rows.view(self.dtype).astype(np.float32)
                 parts.append(values if matrix is None else values @ matrix)
         return np.concatenate(parts)
+
+
+@functools.cache
+def _blas() -> ThreadpoolController:
+    return ThreadpoolController()  # the BLAS libraries loaded (numpy's), found once
 
 
 def open_file(con, root: Path | None, table: str, model_key: str) -> VectorFile:
