@@ -145,7 +145,10 @@ def _run(index: int) -> Episode:
 
 def _episodes(config: GenerateConfig):
     indices = range(config.episodes)
-    if config.workers == 1:
+    # a worker process costs seconds to start (robosuite's import, its own env): never more of them
+    # than episodes, and one episode is made in this process
+    workers = min(config.workers, config.episodes)
+    if workers == 1:
         _init_worker(config)
         try:
             yield from map(_run, indices)
@@ -153,7 +156,7 @@ def _episodes(config: GenerateConfig):
             _worker.pop("env").close()
         return
     # spawn, not fork: a forked MuJoCo/EGL context is not safe to share
-    with multiprocessing.get_context("spawn").Pool(config.workers, _init_worker, (config,)) as pool:
+    with multiprocessing.get_context("spawn").Pool(workers, _init_worker, (config,)) as pool:
         yield from pool.imap(_run, indices)
 
 
