@@ -39,7 +39,7 @@ lint: install
 
 # The whole suite (what CI runs), after the lint, in two passes: all but the tests marked serial on
 # PYTEST_WORKERS pytest-xdist workers, a test file to a worker (tests/conftest.py orders the files),
-# then the serial ones (bounds on time or memory, racing processes) alone. Each pass prints its 20
+# then the serial ones (bounds on time, racing processes) alone. Each pass prints its 20
 # slowest tests (pyproject's addopts); the target fails when either pass fails, and pytest's exit
 # code 5 (no test collected) fails it too.
 PYTEST_WORKERS ?= 2

@@ -54,7 +54,9 @@ with open(sys.argv[1], "w") as report:
     report.write(f"{os.waitstatus_to_exitcode(status)} {usage.ru_maxrss} {own}")
 """
 
-pytestmark = [pytest.mark.slow, pytest.mark.serial]  # a bound on peak memory: not beside other tests
+# A bound on the CLI process's own peak memory, which other processes beside it do not change:
+# it runs on the xdist workers with the rest.
+pytestmark = pytest.mark.slow
 
 
 def _vectors(x: np.ndarray) -> pa.Array:

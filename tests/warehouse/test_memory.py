@@ -13,9 +13,6 @@ from tests.processes import run_zsbr, zsbr_command
 TOO_BIG = "SELECT length(list(i)) FROM range(300000000) t(i)"  # a 2.4 GB list: an aggregate that cannot spill
 SPILLS = "SELECT count(*) AS n FROM (SELECT i, random() AS r FROM range(3000000) t(i) ORDER BY r)"
 
-pytestmark = pytest.mark.serial  # queries at the edge of memory limits: not beside other tests
-
-
 def error_line(done) -> str:
     assert done.returncode == 2, (done.returncode, done.stderr[-3000:])
     assert "Traceback" not in done.stderr and "a bug in zsbr" not in done.stderr, done.stderr
