@@ -26,14 +26,16 @@ from zsbr.storage.warehouse import Warehouse
 # Fixture modules shared by the whole suite: tiny_models (tiny CLIP/OWL-ViT/OWLv2, once per run),
 # ray_cluster (session-scoped local Ray, 2 CPUs), small_disk (a size-limited filesystem), wheel
 # (zsbr built as a wheel, once per run), cached_template / cached_warehouse (ingested and
-# embedded with the tiny models, once per run; a private copy per test). "Once per run": once
-# under pytest-xdist too (tests/fixtures/shared.py).
+# embedded with the tiny models, once per run; a private copy per test), sim_files (small
+# generated robosuite files, once per run). "Once per run": once under pytest-xdist too
+# (tests/fixtures/shared.py).
 pytest_plugins = [
     "tests.fixtures.models",
     "tests.fixtures.ray_cluster",
     "tests.fixtures.disk",
     "tests.fixtures.wheel",
     "tests.fixtures.cached",
+    "tests.fixtures.sim",
 ]
 
 

@@ -190,23 +190,12 @@ def test_a_failures_successful_part_ends_where_it_reaches_its_furthest_stage():
     assert failure_span(_stages(50, grasped=[], lifted=[], above_bin=[], in_bin=[]), CAN) is None
 
 
-@pytest.fixture(scope="module")
-def generated_can_pick(tmp_path_factory):
-    """Two scripted can_pick episodes in the real simulator (seed 3: demo_0 a failure, demo_1 a success)."""
-    from zsbr.sim.generate import GenerateConfig, generate
-
-    out = tmp_path_factory.mktemp("segments") / "can_pick.hdf5"
-    generate(GenerateConfig(task="can_pick", episodes=2, out=str(out), seed=3), progress=False)
-    return out
-
-
 @pytest.mark.sim
-def test_the_oracle_takes_successes_whole_and_each_failure_up_to_its_furthest_stage(
-    warehouse, generated_can_pick, tmp_path
-):
-    ingest_source(warehouse, IngestConfig("robomimic", str(generated_can_pick), "can"), progress=False)
+def test_the_oracle_takes_successes_whole_and_each_failure_up_to_its_furthest_stage(warehouse, sim_files, tmp_path):
+    can_pick = sim_files["configs"]["can_pick"].out  # seed 3: demo_0 a scripted failure, demo_1 a success
+    ingest_source(warehouse, IngestConfig("robomimic", can_pick, "can"), progress=False)
     expected, failures = {}, []
-    with h5py.File(generated_can_pick) as file:
+    with h5py.File(can_pick) as file:
         for name, demo in file["data"].items():
             n = int(demo.attrs["num_samples"])
             if demo.attrs["target"]:

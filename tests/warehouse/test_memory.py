@@ -6,12 +6,11 @@ from __future__ import annotations
 import resource
 import subprocess
 
-import pytest
-
 from tests.processes import run_zsbr, zsbr_command
 
 TOO_BIG = "SELECT length(list(i)) FROM range(300000000) t(i)"  # a 2.4 GB list: an aggregate that cannot spill
 SPILLS = "SELECT count(*) AS n FROM (SELECT i, random() AS r FROM range(3000000) t(i) ORDER BY r)"
+
 
 def error_line(done) -> str:
     assert done.returncode == 2, (done.returncode, done.stderr[-3000:])
