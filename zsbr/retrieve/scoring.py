@@ -12,7 +12,6 @@ the vectors are (zsbr.storage.vectors), in bounded batches, and only scalars go 
    no_detection_rule = 'whole_image').
 
 Memory: one batch of rows (BATCH_ROWS boxes or crops and their vectors) and a few scalars per frame.
-
 """
 
 from __future__ import annotations
@@ -183,9 +182,17 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
         raise ZsbrError(f"no task {task!r} (zsbr tasks list)")
     crop, no_detection_rule = settings[0]
     query, directions = task_queries(con, task, detector_key, clip_key)
-    params = {"dataset": dataset, "camera": camera, "detector_key": detector_key, "clip_key": clip_key}
-    whole = crop == "whole" or no_detection_rule == "whole_image"
-    frame_ids, ranks, logits, counts, crop_sims, frame_sims = _scores(con, root, params, query, directions, whole)
+    params = {"dataset": dataset, "camera": camera, "detector_key": detector_key}
+    frame_ids, ranks, logits, counts = _best_boxes(con, root, params, query)
+    params["clip_key"] = clip_key
+    crop_ids = lookup(con.sql(_CROPS, params=params).to_arrow_reader(BATCH_ROWS), frame_ids, ranks)
+    crop_sims = _similarities(vectors.open_file(con, root, "crops", clip_key), crop_ids, directions)
+    if crop == "whole" or no_detection_rule == "whole_image":
+        whole = con.sql(_FRAME_EMBEDS, params={k: params[k] for k in ("dataset", "camera", "clip_key")})
+        whole_ids = lookup(whole.to_arrow_reader(BATCH_ROWS), frame_ids, np.zeros(len(frame_ids), np.int32))
+        frame_sims = _similarities(vectors.open_file(con, root, "frame_embeds", clip_key), whole_ids, directions)
+    else:
+        frame_sims = np.full((len(frame_ids), 3), np.nan, np.float32)
     scores = pa.table(
         {
             "frame_id": frame_ids,
@@ -202,7 +209,7 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
             },
         }
     )
-    keys = {"task": task, **params}
+    keys = {"task": task, "dataset": dataset, "camera": camera, "detector_key": detector_key, "clip_key": clip_key}
     con.register("zsbr_frame_scores", scores)
     try:
         with db.transaction(con):
@@ -223,24 +230,6 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
     finally:
         con.unregister("zsbr_frame_scores")
     return ScoredFrames(count_frames=len(frame_ids), count_boxes=int(counts.sum()))
-
-
-def _scores(con, root, params: dict, query: np.ndarray, directions: np.ndarray, whole: bool):
-    """Per frame: its best box (id, rank, logit, count of candidates), its crop's similarities and,
-    where `whole`, the whole frame's (else NaN)."""
-    boxes = {k: params[k] for k in ("dataset", "camera", "detector_key")}
-    frame_ids, ranks, logits, counts = _best_boxes(con, root, boxes, query)
-    crop_ids = lookup(con.sql(_CROPS, params=params).to_arrow_reader(BATCH_ROWS), frame_ids, ranks)
-    crop_sims = _similarities(vectors.open_file(con, root, "crops", params["clip_key"]), crop_ids, directions)
-    if whole:
-        frames = con.sql(_FRAME_EMBEDS, params={k: params[k] for k in ("dataset", "camera", "clip_key")})
-        whole_ids = lookup(frames.to_arrow_reader(BATCH_ROWS), frame_ids, np.zeros(len(frame_ids), np.int32))
-        frame_sims = _similarities(
-            vectors.open_file(con, root, "frame_embeds", params["clip_key"]), whole_ids, directions
-        )
-    else:
-        frame_sims = np.full((len(frame_ids), 3), np.nan, np.float32)
-    return frame_ids, ranks, logits, counts, crop_sims, frame_sims
 
 
 def score_cached(con, task: str, dataset: str | None = None) -> int:
