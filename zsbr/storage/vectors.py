@@ -215,21 +215,22 @@ class VectorFile:
         if self.dtype_name == "fp32":
             values = block.view("<f4")
             return np.array(values, dtype=np.float32) if matrix is None else values @ matrix
-        parts = []
+        out = np.empty((len(block), *((self.dim,) if matrix is None else np.shape(matrix)[1:])), np.float32)
+        # One float32 slice, written again for each slice of rows: a fresh 8 MB array per slice
+        # costs its page faults every time (3x the widening and the product together, bench/README.md).
+        widened = None if matrix is None else np.empty((min(len(block), _WIDEN_ROWS), self.dim), np.float32)
         for i in range(0, len(block), _WIDEN_ROWS):
             rows = block[i : i + _WIDEN_ROWS]
+            at = slice(i, i + len(rows))
+            values = out[at] if matrix is None else widened[: len(rows)]
+            stored = rows[:, _SCALE_BYTES:].view(np.int8) if self.dtype_name == "int8" else rows.view(self.dtype)
+            np.copyto(values, stored, casting="unsafe")
+            if matrix is not None:
+                np.matmul(values, matrix, out=out[at])
             if self.dtype_name == "int8":
                 scale = np.ascontiguousarray(rows[:, :_SCALE_BYTES]).view("<f4")[:, 0]
-                values = rows[:, _SCALE_BYTES:].view(np.int8).astype(np.float32)
-                parts.append(
-                    values * scale[:, None]
-                    if matrix is None
-                    else (values @ matrix) * (scale if np.ndim(matrix) == 1 else scale[:, None])
-                )
-            else:
-                values = rows.view(self.dtype).astype(np.float32)
-                parts.append(values if matrix is None else values @ matrix)
-        return np.concatenate(parts)
+                out[at] *= scale if out.ndim == 1 else scale[:, None]
+        return out
 
 
 @functools.cache
