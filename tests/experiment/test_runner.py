@@ -184,8 +184,8 @@ def test_a_run_made_with_another_spec_is_not_reused(tmp_path, capsys):
 # A runner in miniature: the runner's own pool, one worker busy for a minute; prints the worker's pid.
 BUSY_RUNNER = """
 import os, time
-from zsbr.experiment.runner import training_pool
-pool = training_pool(1)
+from zsbr.experiment.runner import worker_pool
+pool = worker_pool(1)
 pool.submit(time.sleep, 60)
 print(next(iter(pool._processes)), flush=True)
 time.sleep(60)

@@ -45,7 +45,7 @@ class ExperimentJob:
     force: tuple[str, ...] = option(
         (), metavar="CELL", help="delete CELL's training runs and recompute them; repeatable"
     )
-    workers: int = option(1, help="training runs at once (each one process)")  # and generation worker processes
+    workers: int = option(1, help="processes at once: data files generated, training runs")
     data: str = option("data/experiments", help="where generated datasets go")
     runs: str = option("runs/experiments", help="where training runs go")
     reports: str = option("reports", help="where results go")
@@ -100,12 +100,9 @@ def run_experiment(warehouse: Warehouse, job: ExperimentJob, progress: bool = Tr
     folder = Path(job.reports) / experiment.name / experiment.preset
 
     _stage("data: generate, render the last frames a retrieval scores, ingest")
-    rendered = plan.rendered()
-    for instance in [*plan.instances(), *plan.experts()]:
-        _say(stages.generate(instance, job.workers, progress))
-        if instance.name in rendered:
-            frames = plan.frames(instance.name)
-            _say(stages.render(instance, experiment.camera, experiment.render_size, progress, frames))
+    instances = [*plan.instances(), *plan.experts()]
+    _make_files(plan, instances, job.workers, progress)
+    for instance in instances:
         _say(stages.ingest(warehouse, instance, progress))
 
     retrievals = plan.retrievals()
@@ -143,9 +140,37 @@ def run_experiment(warehouse: Warehouse, job: ExperimentJob, progress: bool = Tr
     return summary
 
 
-def training_pool(workers: int) -> ProcessPoolExecutor:
-    """The pool training runs go to: spawned processes (torch, MuJoCo and DuckDB must not be
-    forked) that end with the runner, however it ends."""
+def _make_files(plan: Plan, instances: list, workers: int, progress: bool) -> None:
+    """Every instance's files, generated and rendered. With at least as many files as workers, a
+    file is one worker's job, generated in that process (robosuite is imported once a worker, not
+    once a file and worker); with fewer, the files go one at a time, each on `workers` processes."""
+    rendered = plan.rendered()
+    experiment = plan.experiment
+    files = [
+        (instance, i, (experiment.camera, experiment.render_size, plan.frames(instance.name)))
+        if instance.name in rendered
+        else (instance, i, None)
+        for instance in instances
+        for i in range(len(instance.files))
+    ]
+    if workers == 1 or len(files) < workers:
+        for file in files:
+            _say(stages.make_file(*file, workers, progress))
+        return
+    with worker_pool(workers) as pool:
+        futures = [pool.submit(stages.make_file, *file, 1, False) for file in files]
+        try:
+            for future in as_completed(futures):
+                _say(future.result())
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+
+
+def worker_pool(workers: int) -> ProcessPoolExecutor:
+    """The pool the data's files and the training runs go to: spawned processes (torch, MuJoCo and
+    DuckDB must not be forked) that end with the runner, however it ends."""
     context = multiprocessing.get_context("spawn")
     return ProcessPoolExecutor(workers, mp_context=context, initializer=_start_worker, initargs=(os.getpid(),))
 
@@ -172,7 +197,7 @@ def _train_all(warehouse: Warehouse, plan: Plan, runs: list, workers: int, progr
                 failed.append(f"{run.out}: {exc}")
                 _log.error(f"experiment: {run.out}: {exc}")
         return failed
-    with training_pool(workers) as pool:
+    with worker_pool(workers) as pool:
         futures = {pool.submit(stages.train_and_evaluate, str(warehouse.root), run, plan, False): run for run in runs}
         for future in as_completed(futures):
             run = futures[future]

@@ -30,29 +30,35 @@ def _attr(path: Path, name: str) -> dict | None:
     return json.loads(value) if value is not None else None
 
 
-def generate(instance: Instance, workers: int, progress: bool) -> list[str]:
-    """The instance's robomimic files, generated unless present with the same config."""
+def make_file(instance: Instance, index: int, rendering: tuple | None, workers: int, progress: bool) -> list[str]:
+    """The instance's robomimic file of its task `index`: generated, then rendered where `rendering`
+    (camera, size, frames) is given; each step skipped when done already with the same config."""
+    lines = [generate(instance, index, workers, progress)]
+    if rendering is not None:
+        lines.append(render(instance.files[index], *rendering, progress))
+    return lines
+
+
+def generate(instance: Instance, index: int, workers: int, progress: bool) -> str:
+    """The instance's robomimic file of its task `index`, generated unless present with the same config."""
     from zsbr.sim.generate import CONFIG_ATTR, GenerateConfig
     from zsbr.sim.generate import generate as generate_file
 
-    lines = []
-    for task, path in zip(instance.tasks, instance.files):
-        config = GenerateConfig(
-            task=task,
-            episodes=instance.episodes,
-            out=str(path),
-            seed=instance.seed,
-            workers=workers,
-            noise=instance.noise,
-            success_fraction=instance.success_fraction,
-        )
-        made = _attr(path, CONFIG_ATTR)
-        if made is not None and _same_file(made, asdict(config)):
-            lines.append(f"{path}: generated already")
-            continue
-        path.parent.mkdir(parents=True, exist_ok=True)
-        lines.append(str(generate_file(config, progress=progress)))
-    return lines
+    path = instance.files[index]
+    config = GenerateConfig(
+        task=instance.tasks[index],
+        episodes=instance.episodes,
+        out=str(path),
+        seed=instance.seed,
+        workers=workers,
+        noise=instance.noise,
+        success_fraction=instance.success_fraction,
+    )
+    made = _attr(path, CONFIG_ATTR)
+    if made is not None and _same_file(made, asdict(config)):
+        return f"{path}: generated already"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return str(generate_file(config, progress=progress))
 
 
 def _same_file(made: dict, wanted: dict) -> bool:
@@ -62,20 +68,16 @@ def _same_file(made: dict, wanted: dict) -> bool:
     return {k: v for k, v in made.items() if k not in ignore} == {k: v for k, v in wanted.items() if k not in ignore}
 
 
-def render(instance: Instance, camera: str, size: int, progress: bool, frames: str = "last") -> list[str]:
-    """The frames of every episode a retrieval scores (the last; over time for segments), unless
-    rendered already at this camera, size and selection."""
+def render(path: Path, camera: str, size: int, frames: str, progress: bool) -> str:
+    """The frames of every episode of `path` a retrieval scores (the last; over time for segments),
+    unless rendered already at this camera, size and selection."""
     from zsbr.sim.render import RENDER_ATTR, RenderConfig, render_file
 
-    lines = []
-    for path in instance.files:
-        config = RenderConfig(str(path), (camera,), size, frames)
-        made = _attr(path, RENDER_ATTR) or {}
-        if (made.get("cameras"), made.get("size"), made.get("frames")) == ([camera], size, config.frames):
-            lines.append(f"{path}: rendered already")
-            continue
-        lines.append(str(render_file(config, progress=progress)))
-    return lines
+    config = RenderConfig(str(path), (camera,), size, frames)
+    made = _attr(path, RENDER_ATTR) or {}
+    if (made.get("cameras"), made.get("size"), made.get("frames")) == ([camera], size, config.frames):
+        return f"{path}: rendered already"
+    return str(render_file(config, progress=progress))
 
 
 def ingest(warehouse: Warehouse, instance: Instance, progress: bool) -> list[str]:
