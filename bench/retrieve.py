@@ -478,6 +478,10 @@ def main(argv: list[str] | None = None) -> int:
     if not (models / "owlvit" / "config.json").is_file() or not (models / "clip" / "config.json").is_file():
         write_random_models(models, "base", families=("owlvit", "clip"))
     detector, clip = load_detector(str(models / "owlvit")), load_clip(str(models / "clip"))
+    # The text encoders' first forward in a process allocates ~180 MB once (torch's own, not the
+    # cache's): done here, so that the peak of the first timed task is the retrieval's like the rest.
+    detector.embed_queries(["warm-up"])
+    clip.embed_texts(["warm-up"])
     naive_per_frame, naive_source = naive_seconds_per_frame()
     load_at_start = os.getloadavg()
     results = []
