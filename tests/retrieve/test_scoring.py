@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
+from zsbr.retrieve import scoring
 from zsbr.retrieve.scoring import best_boxes, lookup, score_cached
 from zsbr.retrieve.tasks import Task, add_task
 from zsbr.storage import cache, db
@@ -113,6 +114,26 @@ def register_prompts(con, rng, texts: dict[str, str]) -> dict:
     return embeds
 
 
+def add_peg_task(con, rng) -> dict:
+    """Task `t` (detect a peg, success: the nut on it), whole images where nothing is detected;
+    its prompts' embeddings (random), by role."""
+    embeds = register_prompts(con, rng, {"detect": "peg", "success": "nut on peg", "failure": "bare peg"})
+    add_task(
+        con,
+        Task(
+            "t",
+            ("peg",),
+            ("nut on peg",),
+            ("bare peg",),
+            "test",
+            "test",
+            threshold=0.5,
+            no_detection_rule="whole_image",
+        ),
+    )
+    return embeds
+
+
 def stored(vector: np.ndarray, vector_dtype: str) -> np.ndarray:
     """A vector as its storage keeps it: rounded to fp16, or int8 steps of max |v| / 127."""
     if vector_dtype == "int8":
@@ -147,22 +168,8 @@ def test_frame_scores_equal_a_numpy_reference(tmp_path, vector_dtype):
     rng = np.random.default_rng(7)
     warehouse = Warehouse(tmp_path / "w")
     ref = write_cache(warehouse, rng, vector_dtype)
-    texts = {"detect": "peg", "success": "nut on peg", "failure": "bare peg"}
     with db.write(warehouse) as con:
-        embeds = register_prompts(con, rng, texts)
-        add_task(
-            con,
-            Task(
-                "t",
-                ("peg",),
-                ("nut on peg",),
-                ("bare peg",),
-                "test",
-                "test",
-                threshold=0.5,
-                no_detection_rule="whole_image",
-            ),
-        )
+        embeds = add_peg_task(con, rng)
         assert score_cached(con, "t") == 1
         got = {
             (e, s): row
@@ -231,3 +238,22 @@ def test_batches_reduced_one_at_a_time_equal_the_whole_and_lookup_reads_batches(
     for f, r, found in zip(asked_frames, asked_ranks, ids):
         hit = np.flatnonzero((frame_id[::3] == f) & (rank[::3] == r))
         assert found == (hit[0] if len(hit) else -1)
+
+
+@pytest.mark.parametrize("vector_dtype", ["fp32", "int8"])
+def test_frame_scores_are_the_same_on_one_thread_and_on_several(tmp_path, monkeypatch, vector_dtype):
+    """Batches scored on a pool of threads (vectors.map_batches; many small batches here, so that
+    several are in flight) write exactly the rows one thread writes from the same batches."""
+    warehouse = Warehouse(tmp_path / "w")
+    rng = np.random.default_rng(11)
+    write_cache(warehouse, rng, vector_dtype)
+    query = "SELECT * EXCLUDE (computed_at) FROM frame_scores ORDER BY frame_id"
+    rows = {}
+    with db.write(warehouse) as con:
+        add_peg_task(con, rng)
+        monkeypatch.setattr(scoring, "BATCH_ROWS", 4)
+        for threads in ("1", "3"):
+            monkeypatch.setenv("OMP_NUM_THREADS", threads)
+            assert score_cached(con, "t") == 1
+            rows[threads] = con.execute(query).fetchall()
+    assert len(rows["1"]) == 15 and rows["3"] == rows["1"]

@@ -11,7 +11,8 @@ the vectors are (zsbr.storage.vectors), in bounded batches, and only scalars go 
 3. the whole frame likewise, when the task can score whole frames (crop = 'whole', or
    no_detection_rule = 'whole_image').
 
-Memory: one batch of rows (BATCH_ROWS boxes or crops and their vectors) and a few scalars per frame.
+Memory: a few batches of rows in flight (BATCH_ROWS boxes or crops and their vectors; two per
+thread of vectors.map_batches) and a few scalars per frame.
 """
 
 from __future__ import annotations
@@ -87,12 +88,16 @@ def _similarities(vector_file: vectors.VectorFile, ids: np.ndarray, directions: 
     # A batch spans at most BATCH_ROWS rows of the file: sparse ids (one crop in eight) would
     # otherwise map, and fault in, eight times the pages they need.
     sorted_ids = ids[present]
-    start = 0
+    windows, start = [], 0
     while start < len(present):
         end = int(np.searchsorted(sorted_ids, sorted_ids[start] + BATCH_ROWS, side="left"))
-        at = present[start:end]
-        out[at] = vector_file.dot(ids[at], directions)
+        windows.append(present[start:end])
         start = end
+
+    def similarities(at: np.ndarray) -> None:
+        out[at] = vector_file.dot(ids[at], directions)
+
+    list(vectors.map_batches(similarities, windows))
     return out
 
 
@@ -100,13 +105,15 @@ def _best_boxes(con, root, params: dict, query: np.ndarray) -> tuple[np.ndarray,
     """best_boxes over every cached candidate box, streamed: each batch is reduced to its frames'
     best boxes at once, so only a row per frame (and batch) is held, never one per box."""
     box_file = vectors.open_file(con, root, "boxes", params["detector_key"])
-    parts = []
-    for batch in con.sql(_BOXES, params=params).to_arrow_reader(BATCH_ROWS):
+
+    def batch_best(batch: pa.RecordBatch) -> tuple[np.ndarray, ...]:
         ids = batch.column("vector_id").to_numpy()
         shift = batch.column("logit_shift").to_numpy()
         scale = batch.column("logit_scale").to_numpy()
         logit = ((box_file.dot(ids, query) + shift) * scale).astype(np.float32)
-        parts.append(best_boxes(batch.column("frame_id").to_numpy(), batch.column("rank").to_numpy(), logit))
+        return best_boxes(batch.column("frame_id").to_numpy(), batch.column("rank").to_numpy(), logit)
+
+    parts = list(vectors.map_batches(batch_best, con.sql(_BOXES, params=params).to_arrow_reader(BATCH_ROWS)))
     if not parts:
         return np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, np.int32)
     # A frame whose boxes two batches share has a best box in each: the reduction of the

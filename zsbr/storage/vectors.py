@@ -19,7 +19,10 @@ Products run BLAS on one thread: they are matrix-vector (or [dim, 3]) over slice
 thousand rows, bound by memory, where a multi-threaded BLAS gains nothing and, beside other jobs,
 loses most, its threads spinning on each small call (800k int8 rows widened and multiplied by a
 vector 4,096 at a time: 0.10 s on one OpenBLAS thread, 1.65 s on two while a training job used
-both cores). One thread also sums in the same order on every host.
+both cores). One thread also sums in the same order on every host. The cores are used one level
+up instead: `map_batches` runs a scan's batches on a pool of threads (`threads()` of them: the
+CPUs this process may use, or OMP_NUM_THREADS), each batch's mapping, widening and products on its
+own BLAS thread, so a busy core slows one batch, and every product is the same for any count.
 """
 
 from __future__ import annotations
@@ -29,6 +32,9 @@ import hashlib
 import mmap
 import os
 import threading
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -236,6 +242,48 @@ class VectorFile:
 @functools.cache
 def _blas() -> ThreadpoolController:
     return ThreadpoolController()  # the BLAS libraries loaded (numpy's), found once
+
+
+def threads() -> int:
+    """Threads a scan's products use: OMP_NUM_THREADS where set (as BLAS reads it), else the CPUs
+    this process may run on."""
+    setting = os.environ.get("OMP_NUM_THREADS", "")
+    return max(1, int(setting)) if setting.isdigit() else len(os.sched_getaffinity(0))
+
+
+def map_batches(function: Callable, batches: Iterable) -> Iterator:
+    """`function(batch)` for each batch, in order, on threads() threads: a batch is taken from
+    `batches` (in the calling thread: a DuckDB reader stays on its connection's thread) only when
+    fewer than two per thread are in flight, so memory holds a few batches, not the scan."""
+    count = threads()
+    if count == 1:
+        yield from map(function, batches)
+        return
+    pending = deque()
+    # The BLAS limit is process-wide: held here for the whole map, so that no worker's own
+    # limit, ending, gives BLAS back its threads while another worker multiplies.
+    with _blas().limit(limits=1, user_api="blas"):
+        try:
+            for batch in batches:
+                pending.append(_pool(count).submit(function, batch))
+                if len(pending) >= 2 * count:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        finally:
+            for future in pending:
+                future.cancel()
+            for future in pending:
+                if not future.cancelled():
+                    future.exception()  # wait: no worker outlives the map that started it
+
+
+@functools.cache
+def _pool(count: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(count, thread_name_prefix="zsbr-vectors")
+
+
+os.register_at_fork(after_in_child=_pool.cache_clear)  # a forked child has none of the threads
 
 
 def open_file(con, root: Path | None, table: str, model_key: str) -> VectorFile:
