@@ -17,6 +17,7 @@ import pyarrow as pa
 
 from zsbr.embed.frames import selected_frames_sql
 from zsbr.frames import FrameSelection
+from zsbr.storage import db
 
 FRAME_KEY = ("dataset", "episode_id", "step_index", "camera")
 _ON_FRAME = " AND ".join(f"{{a}}.{k} = {{b}}.{k}" for k in FRAME_KEY)
@@ -115,7 +116,7 @@ def plan_embed(
 
 def plan_crops(con, requests: pa.Table, detector_key: str, clip_key: str) -> pa.Table:
     """For requested (frame key, rank) crops of cached boxes: the ones not cached yet, per frame."""
-    cursor = con.cursor()
+    cursor = db.cursor(con)
     cursor.register("crop_requests", requests.select([*FRAME_KEY, "rank"]))
     sql = f"""
         SELECT b.dataset, b.episode_id, b.step_index, b.camera,

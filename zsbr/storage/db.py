@@ -149,6 +149,14 @@ def open_writer(warehouse: Warehouse) -> duckdb.DuckDBPyConnection:
 # A waiter retries at least this often: a file lock has no queue, so a waiter gets in only by
 # trying inside the short gap a busy writer leaves between two commits (zsbr.embed.writer).
 RETRY_CAP_S = 0.02
+# Rows of a DuckDB row group in the warehouse file. A transaction appending at least this many
+# rows to a table has them compressed straight into the file (DuckDB's optimistic write); fewer go
+# to the WAL uncompressed, and past 16 MB of WAL the commit checkpoints. At DuckDB's default
+# (122,880 rows) a new task's 100k frame_scores and 100k retrievals rows (~260 bytes a row in the
+# WAL) took 0.2-0.3 s of commits (bench/README.md, "Writes past the WAL"). DuckDB takes the size
+# at ATTACH only, so a writer attaches the file to an in-memory connection.
+ROW_GROUP_ROWS = 32_768
+_WRITERS: dict[Path, duckdb.DuckDBPyConnection] = {}  # this process's writer of each file
 
 
 def _open(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
@@ -163,7 +171,16 @@ def _open(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
     faults.opened_database(path)
     while True:
         try:
-            return _configure(duckdb.connect(str(path), read_only=read_only), read_only)
+            return _configure(_connect(path, read_only), read_only)
+        except duckdb.ResourceInUseException as exc:
+            # This process's writer has the file attached: a reader, or a nested writer, shares it
+            # (as DuckDB's own instance cache shares a file connected twice).
+            shared = _writer_cursor(path)
+            if shared is not None:
+                return _configure(shared, read_only)
+            holder = "another connection of this process"
+            if "already attached" not in str(exc):
+                raise ZsbrError(faults.damaged_database(path, exc) or f"cannot open {path}: {exc}") from exc
         except duckdb.ConnectionException as exc:
             # This process already holds the file with the other mode (e.g. a test's writer
             # connection left open): a reader may share it; a writer waits for it to close.
@@ -194,6 +211,54 @@ def _open(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
             announced = True
         time.sleep(delay * (0.5 + random.random()))  # jitter: two waiters do not retry in step
         delay = min(delay * 2, RETRY_CAP_S)
+
+
+def _connect(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
+    """A reader connects to the file; a writer attaches it at ROW_GROUP_ROWS (see there)."""
+    if read_only:
+        return duckdb.connect(str(path), read_only=True)
+    con = duckdb.connect()
+    try:
+        con.execute(f"ATTACH {_literal(path)} AS {_identifier(path.stem)} (ROW_GROUP_SIZE {ROW_GROUP_ROWS})")
+        con.execute(f"USE {_identifier(path.stem)}")
+        con.execute(f"SET temp_directory = {_literal(f'{path}.tmp')}")  # as DuckDB's default for the file
+    except BaseException:
+        con.close()
+        raise
+    _WRITERS[path] = con
+    return con
+
+
+def _writer_cursor(path: Path) -> duckdb.DuckDBPyConnection | None:
+    """A new connection to this process's open writer of `path`, or None (none is open)."""
+    writer = _WRITERS.get(path)
+    if writer is None:
+        return None
+    try:
+        return cursor(writer)
+    except duckdb.Error:  # closed: the file is held by what is left of it
+        return None
+
+
+def cursor(con: duckdb.DuckDBPyConnection) -> duckdb.DuckDBPyConnection:
+    """A new connection to `con`'s database (DuckDB's own `con.cursor()` starts in the in-memory
+    database of a writer, which attaches the file: ROW_GROUP_ROWS)."""
+    database = con.execute("SELECT current_database()").fetchall()[0][0]
+    shared = con.cursor()
+    try:
+        shared.execute(f"USE {_identifier(database)}")
+    except BaseException:
+        shared.close()
+        raise
+    return shared
+
+
+def _literal(value) -> str:
+    return "'" + str(value).replace("'", "''") + "'"
+
+
+def _identifier(name: str) -> str:
+    return '"' + name.replace('"', '""') + '"'
 
 
 def open_read_only_file(path: Path) -> duckdb.DuckDBPyConnection:
