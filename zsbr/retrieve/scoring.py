@@ -157,12 +157,20 @@ def lookup(cached, frame_id: np.ndarray, rank: np.ndarray) -> np.ndarray:
     wanted, asked = np.unique(_keys(frame_id, rank), return_inverse=True)
     found = np.full(len(wanted), -1, np.int64)
     for batch in [cached] if isinstance(cached, dict) else cached:
-        keys = _keys(_column(batch, "frame_id"), _column(batch, "rank"))
+        keys, vector_id = _keys(_column(batch, "frame_id"), _column(batch, "rank")), _column(batch, "vector_id")
         if not len(keys):
             continue
-        at = np.minimum(np.searchsorted(wanted, keys), len(wanted) - 1)
-        hit = wanted[at] == keys
-        found[at[hit]] = _column(batch, "vector_id")[hit]
+        if not bool(np.all(keys[1:] >= keys[:-1])):  # a scan's rows come in commit order, sorted
+            order = np.argsort(keys, kind="stable")
+            keys, vector_id = keys[order], vector_id[order]
+        # The pairs asked within the batch's range are searched among its rows (a few thousand
+        # into a batch, not each of the batch's rows into all the pairs asked).
+        start = int(np.searchsorted(wanted, keys[0], side="left"))
+        stop = int(np.searchsorted(wanted, keys[-1], side="right"))
+        window = wanted[start:stop]
+        at = np.searchsorted(keys, window, side="right") - 1  # the batch's last row of a key
+        hit = (at >= 0) & (keys[np.maximum(at, 0)] == window)
+        found[start:stop][hit] = vector_id[at[hit]]
     return found[asked]
 
 
