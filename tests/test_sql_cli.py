@@ -43,7 +43,7 @@ def test_without_write_every_change_is_refused_in_one_line(cached, statement, ca
         ("DELETE FROM crops WHERE rank = 0", "delete 3 of the 24 rows of crops"),
         ("ALTER TABLE frame_embeds DROP COLUMN vector_id", "alter the columns of frame_embeds"),
         ("UPDATE boxes SET objectness = 0", "update rows of boxes"),
-        ("DELETE FROM retrievals; DELETE FROM models", "delete 2 of the 2 rows of models"),
+        ("DELETE FROM retrieval_rows; DELETE FROM models", "delete 2 of the 2 rows of models"),
     ],
 )
 def test_with_write_the_cache_is_still_protected(cached, statement, loss, capsys):

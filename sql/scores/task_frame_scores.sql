@@ -10,7 +10,9 @@
 -- stand in); an uncounted frame is a failure whatever its margin (the paper's rule).
 -- is_embed_cached is false where the embedding needed is not in the cache: its margin is NULL.
 -- is_in_window: the frame is one of the task's last_n latest cached frames (all where last_n is
--- NULL), whose margins its score aggregation combines; recency = 0 for the latest.
+-- NULL), whose margins its score aggregation combines; recency = 0 for the latest (frame_scores
+-- carries it: ranking each episode's frames here, by the keys' strings, was a retrieval's costliest
+-- step).
 -- computed_at: when the scores were computed (a later embed or fill shows after the next scoring).
 CREATE OR REPLACE VIEW task_frame_scores AS
 WITH scored AS (
@@ -32,12 +34,7 @@ decided AS (
             OR task_settings.no_detection_rule = 'whole_image' AS is_counted,
         task_settings.crop = 'whole'
             OR (NOT scored.score >= task_settings.threshold AND task_settings.no_detection_rule = 'whole_image')
-            AS is_whole_image,
-        row_number() OVER (
-            PARTITION BY scored.task, scored.detector_key, scored.clip_key, scored.dataset, scored.episode_id,
-                scored.camera
-            ORDER BY scored.step_index DESC
-        ) - 1 AS recency
+            AS is_whole_image
     FROM scored
     JOIN task_settings USING (task)
 )

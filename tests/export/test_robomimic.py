@@ -188,7 +188,16 @@ def test_refuses_without_a_retrieval_or_with_mixed_models(pipeline, private_ware
             watch=(target,),
         )
     with db.write(private_warehouse) as con:
-        con.execute("UPDATE retrievals SET clip_key = 'clip-other' WHERE dataset = 'one' AND episode_id = 'demo_0'")
+        # one episode's decision under another model pair (as a hand-edited or migrated warehouse may hold)
+        other = con.execute(
+            "INSERT INTO retrieval_scopes SELECT (SELECT max(retrieval_id) FROM retrieval_scopes) + 1, task, dataset, "
+            "detector_key, 'clip-other', camera, computed_at FROM retrieval_scopes WHERE dataset = 'one' RETURNING retrieval_id"
+        ).fetchall()[0][0]
+        con.execute(
+            "UPDATE retrieval_rows SET retrieval_id = ? WHERE episode_id = 'demo_0' AND retrieval_id IN "
+            "(SELECT retrieval_id FROM retrieval_scopes WHERE dataset = 'one' AND clip_key != 'clip-other')",
+            [other],
+        )
     before = sha256(private_warehouse.db_path)
     assert_refused(
         capsys,

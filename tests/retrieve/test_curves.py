@@ -6,13 +6,14 @@ embedded, fp32), and over hand-made frame scores for the cases random models nee
 from __future__ import annotations
 
 import math
-from datetime import UTC, datetime
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from scipy.stats import spearmanr
 
 from zsbr.retrieve.retrieve import RetrieveConfig, retrieve
+from zsbr.retrieve.scoring import write_frame_scores
 from zsbr.retrieve.tasks import Task, add_task
 from zsbr.storage.db import insert
 
@@ -186,7 +187,6 @@ def write_scores(con, task: Task, episodes: dict[str, list[tuple]]) -> None:
     written over the same episodes share their frames."""
     add_task(con, task)
     keys, scores = [], []
-    now = datetime.now(UTC)
     for e, (episode, frames) in enumerate(sorted(episodes.items())):
         for step, (logit, margin) in enumerate(frames):
             frame_id = 10_000 + 100 * e + step
@@ -196,23 +196,10 @@ def write_scores(con, task: Task, episodes: dict[str, list[tuple]]) -> None:
             sims = dict.fromkeys(("crop_sim_success", "crop_sim_failure", "crop_margin", *WHOLE_FRAME))
             if margin is not None:
                 sims.update(crop_sim_success=margin, crop_sim_failure=0.0, crop_margin=margin)
-            scores.append(
-                {
-                    "task": task.name,
-                    "detector_key": "d",
-                    "clip_key": "k",
-                    "dataset": "hand",
-                    "camera": "c",
-                    "frame_id": frame_id,
-                    "rank": 0,
-                    "logit": logit,
-                    "count_candidates": 1,
-                    **sims,
-                    "computed_at": now,
-                }
-            )
+            scores.append({"frame_id": frame_id, "rank": 0, "logit": logit, "count_candidates": 1, **sims})
     insert(con, "frame_keys", keys, "ON CONFLICT DO NOTHING")
-    insert(con, "frame_scores", scores)
+    scope = {"task": task.name, "detector_key": "d", "clip_key": "k", "dataset": "hand", "camera": "c"}
+    write_frame_scores(con, scope, pa.Table.from_pylist(scores))
 
 
 SEEN, UNSEEN = 5.0, -5.0  # logits: sigmoid 0.993 and 0.007 against the threshold 0.5

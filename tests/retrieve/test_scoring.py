@@ -257,3 +257,39 @@ def test_frame_scores_are_the_same_on_one_thread_and_on_several(tmp_path, monkey
             assert score_cached(con, "t") == 1
             rows[threads] = con.execute(query).fetchall()
     assert len(rows["1"]) == 15 and rows["3"] == rows["1"]
+
+
+def test_a_scoring_replaces_its_scope_whole_and_ranks_each_episode_s_frames_latest_first(tmp_path):
+    warehouse = Warehouse(tmp_path)
+    # frames 1-3: steps 4, 0, 9 of episode a; frame 4: step 2 of episode b
+    keys = [(1, "a", 4), (2, "a", 0), (3, "a", 9), (4, "b", 2)]
+    sims = dict.fromkeys(
+        (
+            "crop_sim_success",
+            "crop_sim_failure",
+            "crop_margin",
+            "frame_sim_success",
+            "frame_sim_failure",
+            "frame_margin",
+        ),
+        pa.nulls(4, pa.float32()),
+    )
+
+    def scores(logit: float) -> pa.Table:
+        return pa.table(
+            {"frame_id": [1, 2, 3, 4], "rank": [0] * 4, "logit": [logit] * 4, "count_candidates": [8] * 4, **sims}
+        )
+
+    scope = {"task": "t", "detector_key": "d", "clip_key": "c", "dataset": "ds", "camera": "cam"}
+    with db.write(warehouse) as con:
+        con.executemany("INSERT INTO frame_keys VALUES (?, 'ds', ?, ?, 'cam')", keys)
+        scoring.write_frame_scores(con, scope, scores(1.0))
+        scoring.write_frame_scores(con, {**scope, "task": "other"}, scores(2.0))
+        scoring.write_frame_scores(con, scope, scores(3.0))  # again: the first scoring's rows go
+        view = con.execute("SELECT task, frame_id, logit, recency FROM frame_scores ORDER BY task, frame_id").fetchall()
+        scopes = con.execute("SELECT scope_id, task FROM frame_score_scopes ORDER BY scope_id").fetchall()
+        stored = con.execute("SELECT count(*) FROM frame_score_rows").fetchall()[0][0]
+    recency = {1: 1, 2: 2, 3: 0, 4: 0}
+    assert view == [("other", f, 2.0, recency[f]) for f in recency] + [("t", f, 3.0, recency[f]) for f in recency]
+    assert scopes == [(2, "other"), (3, "t")]  # a new id for each scoring, none reused
+    assert stored == 8

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from tests.decisions import write_decisions
 from tests.fixtures.cached import PEG_PROMPTS
 from zsbr import catalog
 from zsbr.cli import main
@@ -86,14 +87,18 @@ def test_add_replace_and_remove_user_tasks(warehouse):
         add_task(con, task(name="office"))
     with pytest.raises(ZsbrError, match="catalog task"):
         remove_task(con, "office")
-    con.execute(
-        "INSERT INTO retrievals (task, dataset, episode_id, margin, detected, retrieved, detector_key, clip_key, "
-        "computed_at) VALUES ('peg_right', 'demo', 'demo_0', 0.1, true, true, 'd', 'c', now())"
-    )
+    write_decisions(con, "peg_right", "demo", {"demo_0": (0.1, True, True)})
+    write_decisions(con, "other", "demo", {"demo_0": (0.1, True, True), "demo_1": (-0.1, True, False)})
     con.execute("INSERT INTO retrieval_tasks VALUES ('peg_right', 'demo', '{}', now())")
+    con.execute("INSERT INTO frame_score_scopes VALUES (1, 'peg_right', 'd', 'c', 'demo', 'agentview', now())")
+    con.execute(
+        "INSERT INTO frame_score_rows (scope_id, frame_id, rank, logit, count_candidates, recency) VALUES (1, 1, 0, 0.5, 1, 0)"
+    )
     assert remove_task(con, "peg_right") == 1
-    assert con.execute("SELECT count(*) FROM retrievals").fetchall()[0][0] == 0
-    assert con.execute("SELECT count(*) FROM retrieval_tasks").fetchall()[0][0] == 0
+    for table in ("retrieval_tasks", "retrieval_scopes", "frame_score_scopes"):
+        assert con.execute(f"SELECT count(*) FROM {table} WHERE task = 'peg_right'").fetchall() == [(0,)]
+    assert con.execute("SELECT count(*) FROM frame_score_rows").fetchall() == [(0,)]
+    assert con.execute("SELECT task, count(*) FROM retrievals GROUP BY task").fetchall() == [("other", 2)]
     with pytest.raises(ZsbrError, match="no task 'peg_right'"):
         get_task(con, "peg_right")
 

@@ -1,9 +1,8 @@
-import datetime as dt
-
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from tests.decisions import write_decisions
 from tests.train.conftest import DATASET, LENGTHS
 from zsbr.errors import ZsbrError
 from zsbr.storage import db
@@ -15,14 +14,8 @@ SUCCESSES = sorted(f"demo_{i}" for i in range(0, len(LENGTHS), 2))
 
 
 def _write_retrievals(warehouse, task, retrieved: dict[str, bool]):
-    con = db.connect(warehouse)
-    now = dt.datetime.now(dt.UTC)
-    con.executemany(
-        "INSERT INTO retrievals (task, dataset, episode_id, margin, detected, retrieved, detector_key, clip_key, "
-        "computed_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-        [(task, DATASET, e, 0.1 if r else -0.1, True, r, "det", "clip", now) for e, r in retrieved.items()],
-    )
-    con.close()
+    with db.write(warehouse) as con:
+        write_decisions(con, task, DATASET, {e: (0.1 if r else -0.1, True, r) for e, r in retrieved.items()})
 
 
 def test_all_and_success_only_follow_success_label(ingested_low_dim):

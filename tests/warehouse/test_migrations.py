@@ -131,6 +131,57 @@ def test_a_stored_rule_that_does_not_parse_stops_the_migration_and_changes_nothi
     con.close()
 
 
+def test_a_format_6_warehouse_keeps_its_frame_scores_under_scopes(warehouse):
+    con = build(warehouse, 6)
+    # frames 1 and 3: steps 0 and 5 of one episode; frame 2 another's; frame 4 has no key (no view showed it)
+    con.execute("INSERT INTO frame_keys VALUES (1, 'demo', 'e0', 0, 'agentview'), (3, 'demo', 'e0', 5, 'agentview')")
+    con.execute("INSERT INTO frame_keys VALUES (2, 'demo', 'e1', 7, 'agentview')")
+    scored = [  # task, detector_key, clip_key, dataset, camera, frame_id, rank, logit, count, 6 sims, computed_at
+        ("peg", "d", "c", "demo", "agentview", frame_id, 1, 0.5 * frame_id, 8, 0.25, 0.5, -0.25, None, None, None, at)
+        for frame_id, at in (
+            (3, "2026-12-15 12:00:00+00"),
+            (1, "2026-12-15 12:00:01+00"),
+            (4, "2026-12-15 12:00:00+00"),
+        )
+    ] + [
+        (
+            "can",
+            "d",
+            "c",
+            "demo",
+            "agentview",
+            2,
+            0,
+            -1.0,
+            8,
+            None,
+            None,
+            None,
+            0.125,
+            0.25,
+            -0.125,
+            "2026-12-14 08:00:00+00",
+        )
+    ]
+    con.executemany(
+        "INSERT INTO frame_scores VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?::TIMESTAMPTZ)", scored
+    )
+    con.close()
+    db.refresh_views(warehouse)
+    assert rows(warehouse, "SELECT scope_id, task, computed_at::VARCHAR FROM frame_score_scopes ORDER BY scope_id") == [
+        (1, "can", "2026-12-14 08:00:00+00"),
+        (2, "peg", "2026-12-15 12:00:01+00"),  # its rows' latest
+    ]
+    assert rows(warehouse, "SELECT scope_id, frame_id, recency FROM frame_score_rows ORDER BY ALL") == [
+        (1, 2, 0),
+        (2, 1, 1),
+        (2, 3, 0),
+    ]
+    view = rows(warehouse, "SELECT * EXCLUDE (recency, computed_at) FROM frame_scores ORDER BY task, frame_id")
+    assert view == [row[:-1] for row in sorted(scored, key=lambda row: (row[0], row[5])) if row[5] != 4]
+    assert rows(warehouse, "SELECT count(*) FROM duckdb_tables() WHERE table_name = 'frame_scores'") == [(0,)]
+
+
 def _shape(warehouse: Warehouse) -> dict:
     """Every table's columns (name, type, nullable, in order) and keys."""
     with db.read(warehouse) as con:

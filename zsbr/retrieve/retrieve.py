@@ -21,7 +21,7 @@ from zsbr.models.loading import DEVICES, DTYPE_CHOICES
 from zsbr.retrieve.models import CACHE_DTYPE, retrieval_models
 from zsbr.retrieve.prompts import embed_task_prompts
 from zsbr.retrieve.scoring import score_task
-from zsbr.retrieve.tasks import UNITS, Task, get_task, sync_catalog
+from zsbr.retrieve.tasks import UNITS, Task, delete_decisions, get_task, sync_catalog
 from zsbr.storage import db, schemas
 from zsbr.storage.db import insert, transaction
 from zsbr.storage.warehouse import Warehouse, check_identifier
@@ -33,7 +33,7 @@ WHERE task = $task AND dataset = $dataset AND detector_key = $detector_key AND c
 """
 
 _EPISODE_SCORES = """
-SELECT * FROM task_episode_scores
+SELECT {columns}, is_complete, count_frames, count_frames_crop_cached FROM task_episode_scores
 WHERE task = $task AND dataset = $dataset AND detector_key = $detector_key AND clip_key = $clip_key
     AND camera = $camera
 """
@@ -178,7 +178,8 @@ def decide(con, task: str, dataset: str, detector_key: str, clip_key: str, camer
     """Evaluate task_episode_scores for one retrieval into the temporary table zsbr_decisions
     (DuckDB's memory, which spills, not Python's) and return its counts."""
     params = {"task": task, "dataset": dataset, "detector_key": detector_key, "clip_key": clip_key, "camera": camera}
-    con.execute(f"CREATE OR REPLACE TEMP TABLE zsbr_decisions AS {_EPISODE_SCORES}", params)
+    columns = ", ".join(f'"{name}"' for name in _decided_columns())
+    con.execute(f"CREATE OR REPLACE TEMP TABLE zsbr_decisions AS {_EPISODE_SCORES.format(columns=columns)}", params)
     names = ("episodes", "incomplete", "retrieved", "detected", "frames", "frames_crop_cached")
     values = con.execute("""
         SELECT count(*), count(*) FILTER (WHERE NOT is_complete),
@@ -198,22 +199,27 @@ def decide_segments(con, task: str, dataset: str, detector_key: str, clip_key: s
     return con.execute("SELECT count(*), count(DISTINCT episode_id) FROM zsbr_segments").fetchall()[0]
 
 
-def write_retrievals(con, task: Task, dataset: str) -> int:
+def _decided_columns() -> list[str]:
+    """The columns of a retrievals row that differ from row to row of one retrieval."""
+    return [name for name in schemas.load("retrieval_rows").names if name != "retrieval_id"]
+
+
+def write_retrievals(con, task: Task, dataset: str, detector_key: str, clip_key: str, camera: str) -> int:
     """Make the task's rows for the dataset equal the complete decisions of zsbr_decisions (`decide`)
     and its segments those of zsbr_segments (`decide_segments`), and record the task that decided
-    them, in one transaction: the old rows go, the new ones come.
+    them, in one transaction: the old rows go, the new ones come, under a new retrieval_scopes row.
 
-    (retrievals has no key index: inserting a million rows through one cost seconds, and the
+    (retrieval_rows has no key index: inserting a million rows through one cost seconds, and the
     replacement of a (task, dataset) whole keeps its rows unique. bench/README.md.)
     """
     now = datetime.now(UTC)
-    decided = [name for name in schemas.load("retrievals").names if name != "computed_at"]
     decided_by = {
         "task": task.name,
         "dataset": dataset,
         "definition": json.dumps(task.definition()),
         "computed_at": now,
     }
+    scope = {"task": task.name, "dataset": dataset, "detector_key": detector_key, "clip_key": clip_key}
     with transaction(con):
         insert(
             con,
@@ -221,21 +227,21 @@ def write_retrievals(con, task: Task, dataset: str) -> int:
             [decided_by],
             "ON CONFLICT DO UPDATE SET definition = excluded.definition, computed_at = excluded.computed_at",
         )
-        con.execute(
-            "DELETE FROM retrievals WHERE task = $task AND dataset = $dataset", {"task": task.name, "dataset": dataset}
-        )
-        con.execute(
-            "DELETE FROM segments WHERE task = $task AND dataset = $dataset", {"task": task.name, "dataset": dataset}
-        )
+        retrieval_id = db.next_id(con, "retrieval_scopes", "retrieval_id")
+        delete_decisions(con, task.name, dataset)
         segment_columns = ", ".join(f'"{name}"' for name in schemas.load("segments").names if name != "computed_at")
         con.execute(
             f"INSERT INTO segments BY NAME SELECT {segment_columns}, $now AS computed_at FROM zsbr_segments",
             {"now": now},
         )
-        columns = ", ".join(f'"{name}"' for name in decided)
+        con.execute(
+            "INSERT INTO retrieval_scopes VALUES ($retrieval_id, $task, $dataset, $detector_key, $clip_key, $camera, $now)",
+            {**scope, "retrieval_id": retrieval_id, "camera": camera, "now": now},
+        )
+        columns = ", ".join(f'"{name}"' for name in _decided_columns())
         return con.execute(
-            f"INSERT INTO retrievals BY NAME SELECT {columns}, $now AS computed_at FROM zsbr_decisions WHERE is_complete",
-            {"now": now},
+            f"INSERT INTO retrieval_rows SELECT $retrieval_id, {columns} FROM zsbr_decisions WHERE is_complete",
+            {"retrieval_id": retrieval_id},
         ).fetchall()[0][0]
 
 
@@ -268,7 +274,7 @@ def retrieve(con, task: Task, config: RetrieveConfig, detector, clip) -> Retriev
                 f"lacks (view task_missing_crops); run `zsbr embed --fill-missing-crops --task {task.name} --dataset "
                 f"{config.dataset}`, or pass --skip-incomplete to write the other episodes only"
             )
-        written = write_retrievals(con, task, config.dataset)
+        written = write_retrievals(con, task, config.dataset, detector.model_key, clip.model_key, camera)
     finally:
         con.execute("DROP TABLE IF EXISTS zsbr_decisions")
         con.execute("DROP TABLE IF EXISTS zsbr_segments")

@@ -2,7 +2,8 @@
 
 The inner products of a new task are the whole arithmetic of a retrieval. They run here, where
 the vectors are (zsbr.storage.vectors), in bounded batches, and only scalars go on: one
-`frame_scores` row per cached frame, which the views of sql/scores read. Per frame:
+`frame_scores` row per cached frame (stored as frame_score_rows under its scope), which the views
+of sql/scores read. Per frame:
 
 1. every cached candidate box: logit = (class_embed . q + logit_shift) * logit_scale, q the
    task's detection query (task_prompt_embeds); the best box and its logit;
@@ -23,7 +24,7 @@ import numpy as np
 import pyarrow as pa
 
 from zsbr.errors import ZsbrError
-from zsbr.storage import db, vectors
+from zsbr.storage import db, schemas, vectors
 
 BATCH_ROWS = 32_768  # vectors gathered at a time: 64 MB at 512-d fp32
 
@@ -42,19 +43,6 @@ SELECT frame_id, 0 AS rank, vector_id FROM frame_embeds
 WHERE dataset = $dataset AND camera = $camera AND clip_key = $clip_key
 """
 
-_COLUMNS = (
-    "frame_id",
-    "rank",
-    "logit",
-    "count_candidates",
-    "crop_sim_success",
-    "crop_sim_failure",
-    "crop_margin",
-    "frame_sim_success",
-    "frame_sim_failure",
-    "frame_margin",
-)
-
 
 @dataclass
 class ScoredFrames:
@@ -63,21 +51,27 @@ class ScoredFrames:
 
 
 def task_queries(con, task: str, detector_key: str, clip_key: str) -> tuple[np.ndarray, np.ndarray]:
-    """The task's detection query [D] and its CLIP (success, failure, margin) directions [D, 3]."""
-    detect = con.execute(
-        "SELECT embed FROM task_prompt_embeds WHERE task = $task AND role = 'detect' AND model_key = $key",
-        {"task": task, "key": detector_key},
-    ).fetchall()
-    clip = con.execute(
-        "SELECT success_embed, failure_embed, margin_embed FROM task_clip_prompts WHERE task = $task AND clip_key = $key",
-        {"task": task, "key": clip_key},
-    ).fetchall()
-    if not detect or not clip:
-        raise ZsbrError(
-            f"task {task!r} has no prompt embeddings under {detector_key if not detect else clip_key}: "
-            "`zsbr retrieve` embeds them"
-        )
-    return np.asarray(detect[0][0], np.float32), np.asarray(clip[0], np.float32).T
+    """The task's detection query [D] and its CLIP (success, failure, margin) directions [D, 3].
+
+    One read of task_prompt_embeds; the margin is computed as task_clip_prompts does (in double,
+    then float32), which a second pass over the prompts would cost a retrieval ~25 ms to return."""
+    embeds = dict(
+        con.execute(
+            "SELECT role, embed FROM task_prompt_embeds WHERE task = $task AND ((role = 'detect' AND model_key = "
+            "$detector_key) OR (role IN ('success', 'failure') AND model_key = $clip_key))",
+            {"task": task, "detector_key": detector_key, "clip_key": clip_key},
+        ).fetchall()
+    )
+    missing = [
+        key
+        for key, roles in ((detector_key, ("detect",)), (clip_key, ("success", "failure")))
+        if not all(r in embeds for r in roles)
+    ]
+    if missing:
+        raise ZsbrError(f"task {task!r} has no prompt embeddings under {missing[0]}: `zsbr retrieve` embeds them")
+    success, failure = (np.asarray(embeds[role], np.float32) for role in ("success", "failure"))
+    margin = (success.astype(np.float64) - failure).astype(np.float32)
+    return np.asarray(embeds["detect"], np.float32), np.stack([success, failure, margin], axis=1)
 
 
 def _similarities(vector_file: vectors.VectorFile, ids: np.ndarray, directions: np.ndarray) -> np.ndarray:
@@ -225,26 +219,44 @@ def score_task(con, task: str, dataset: str, camera: str, detector_key: str, cli
         }
     )
     keys = {"task": task, "dataset": dataset, "camera": camera, "detector_key": detector_key, "clip_key": clip_key}
-    con.register("zsbr_frame_scores", scores)
-    try:
-        with db.transaction(con):
-            con.execute(
-                "DELETE FROM frame_scores WHERE task = $task AND dataset = $dataset AND camera = $camera "
-                "AND detector_key = $detector_key AND clip_key = $clip_key",
-                keys,
-            )
+    write_frame_scores(con, keys, scores)
+    return ScoredFrames(count_frames=len(frame_ids), count_boxes=int(counts.sum()))
+
+
+def write_frame_scores(con, keys: dict, scores: pa.Table) -> None:
+    """Replace the frame scores of one scope (`keys`: task, detector_key, clip_key, dataset,
+    camera) with `scores` (a row per frame: the columns of frame_score_rows but scope_id and
+    recency), under a new scope_id, in one transaction.
+
+    Each row's recency (its rank among the scope's frames of its episode, latest first) is
+    computed here, once per scoring: the views read it instead of ranking every frame by strings
+    (the scope's keys and episode) each time they are read."""
+    names = schemas.load("frame_score_rows").names
+    scope = "task = $task AND detector_key = $detector_key AND clip_key = $clip_key AND dataset = $dataset AND camera = $camera"
+    with db.transaction(con):
+        scope_id = db.next_id(con, "frame_score_scopes", "scope_id")
+        con.execute(
+            f"DELETE FROM frame_score_rows WHERE scope_id IN (SELECT scope_id FROM frame_score_scopes WHERE {scope})",
+            keys,
+        )
+        con.execute(f"DELETE FROM frame_score_scopes WHERE {scope}", keys)
+        con.execute(
+            "INSERT INTO frame_score_scopes VALUES ($scope_id, $task, $detector_key, $clip_key, $dataset, $camera, now())",
+            {**keys, "scope_id": scope_id},
+        )
+        con.register("zsbr_frame_scores", scores)
+        try:
             con.execute(
                 f"""
-                INSERT INTO frame_scores BY NAME
-                SELECT $task AS task, $detector_key AS detector_key, $clip_key AS clip_key, $dataset AS dataset,
-                    $camera AS camera, {", ".join(_COLUMNS)}, now() AS computed_at
-                FROM zsbr_frame_scores
+                INSERT INTO frame_score_rows ({", ".join(names)})
+                SELECT $scope_id, {", ".join(f"scores.{name}" for name in names if name not in ("scope_id", "recency"))},
+                    row_number() OVER (PARTITION BY keys.episode_id ORDER BY keys.step_index DESC) - 1
+                FROM zsbr_frame_scores AS scores JOIN frame_keys AS keys ON keys.frame_id = scores.frame_id
             """,
-                keys,
+                {"scope_id": scope_id},
             )
-    finally:
-        con.unregister("zsbr_frame_scores")
-    return ScoredFrames(count_frames=len(frame_ids), count_boxes=int(counts.sum()))
+        finally:
+            con.unregister("zsbr_frame_scores")
 
 
 def score_cached(con, task: str, dataset: str | None = None) -> int:

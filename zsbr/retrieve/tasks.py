@@ -255,9 +255,23 @@ def remove_task(con, name: str) -> int:
     if task.origin == "catalog":
         raise ZsbrError(f"task {name!r} is a catalog task: remove it from jobs/tasks.toml instead")
     with transaction(con):
-        removed = con.execute("SELECT count(*) FROM retrievals WHERE task = $name", {"name": name}).fetchall()[0][0]
-        con.execute("DELETE FROM retrievals WHERE task = $name", {"name": name})
-        con.execute("DELETE FROM segments WHERE task = $name", {"name": name})
+        removed = delete_decisions(con, name)
+        con.execute(
+            "DELETE FROM frame_score_rows WHERE scope_id IN (SELECT scope_id FROM frame_score_scopes WHERE task = $name)",
+            {"name": name},
+        )
+        con.execute("DELETE FROM frame_score_scopes WHERE task = $name", {"name": name})
         con.execute("DELETE FROM retrieval_tasks WHERE task = $name", {"name": name})
         con.execute("DELETE FROM tasks WHERE name = $name", {"name": name})
+    return removed
+
+
+def delete_decisions(con, task: str, dataset: str | None = None) -> int:
+    """Delete a task's retrievals (the rows and their scopes) and segments, on `dataset` or on
+    every dataset; returns the retrievals rows removed. The caller holds the transaction."""
+    params = {"task": task, "dataset": dataset}
+    scopes = "SELECT retrieval_id FROM retrieval_scopes WHERE task = $task AND ($dataset IS NULL OR dataset = $dataset)"
+    removed = con.execute(f"DELETE FROM retrieval_rows WHERE retrieval_id IN ({scopes})", params).fetchall()[0][0]
+    con.execute("DELETE FROM retrieval_scopes WHERE task = $task AND ($dataset IS NULL OR dataset = $dataset)", params)
+    con.execute("DELETE FROM segments WHERE task = $task AND ($dataset IS NULL OR dataset = $dataset)", params)
     return removed

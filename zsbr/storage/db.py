@@ -53,10 +53,12 @@ SQL_FILES = (
     "sources/task_settings.sql",
     "cache/task_prompt_embeds.sql",
     "cache/task_clip_prompts.sql",
+    "scores/frame_scores.sql",
     "scores/task_frame_scores.sql",
     "scores/task_frame_detections.sql",
     "decisions/task_episode_scores.sql",
     "decisions/task_missing_crops.sql",
+    "decisions/retrievals.sql",
     "curves/task_frame_curves.sql",
     "curves/task_episode_curves.sql",
     "curves/task_segments.sql",
@@ -372,6 +374,12 @@ def transaction(con: duckdb.DuckDBPyConnection):
         con.execute("ROLLBACK")
         raise
     con.execute("COMMIT")
+
+
+def next_id(con: duckdb.DuckDBPyConnection, table: str, column: str) -> int:
+    """The next integer surrogate of `table` (one above the largest, 1 in an empty table): taken
+    before the rows it replaces are deleted, so that an id is never reused in one transaction."""
+    return con.execute(f'SELECT coalesce(max("{column}"), 0) + 1 FROM "{table}"').fetchall()[0][0]
 
 
 def insert(con: duckdb.DuckDBPyConnection, table: str, rows: list[dict] | pa.Table, conflict: str = "") -> int:

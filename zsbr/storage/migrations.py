@@ -19,6 +19,11 @@ every format below FORMAT_VERSION has its step). The formats:
 - 6: success over time: tasks rows carry their retrieval unit and curve settings (unit,
   smooth_frames, enter_margin, exit_margin, min_frames); the segments table; sub-goal sequences
   (sequences) and their aligned spans (subgoal_spans).
+- 7: a task's frame scores and its decisions as numbers under integer scopes: frame_score_rows
+  (scope_id, the scores, each frame's recency) under frame_score_scopes (task, models, dataset,
+  camera, computed_at), and retrieval_rows (retrieval_id, the episode, its decision) under
+  retrieval_scopes (task, dataset, models, camera, computed_at); frame_scores and retrievals
+  become the views of sql/scores/frame_scores.sql and sql/decisions/retrievals.sql that join them.
 
 Every step is frozen code, written for its format: it runs the CREATE TABLE statements of the
 tables as they were at that format (FORMAT_TABLES, from schemas/*.json at the commits above) and
@@ -544,10 +549,90 @@ def _migrate_5_to_6(con, warehouse) -> None:
         con.execute(FORMAT_TABLES[6][table])
 
 
+# --- 6 -> 7 ----------------------------------------------------------------------------------
+
+_SCOPE_7 = '"task", "detector_key", "clip_key", "dataset", "camera"'
+_RETRIEVAL_SCOPE_7 = '"task", "dataset", "detector_key", "clip_key", "camera"'
+FORMAT_TABLES[7] = {  # schemas/*.json at the commit that made format 7: scores and decisions under scopes
+    **{table: create for table, create in FORMAT_TABLES[6].items() if table not in ("frame_scores", "retrievals")},
+    "frame_score_scopes": """
+        CREATE TABLE IF NOT EXISTS "frame_score_scopes" (
+            "scope_id" BIGINT NOT NULL, "task" VARCHAR NOT NULL, "detector_key" VARCHAR NOT NULL,
+            "clip_key" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL, "camera" VARCHAR NOT NULL,
+            "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("scope_id")
+        )""",
+    "frame_score_rows": """
+        CREATE TABLE IF NOT EXISTS "frame_score_rows" (
+            "scope_id" BIGINT NOT NULL, "frame_id" BIGINT NOT NULL, "rank" INTEGER NOT NULL,
+            "logit" FLOAT NOT NULL, "count_candidates" INTEGER NOT NULL,
+            "crop_sim_success" FLOAT, "crop_sim_failure" FLOAT, "crop_margin" FLOAT,
+            "frame_sim_success" FLOAT, "frame_sim_failure" FLOAT, "frame_margin" FLOAT,
+            "recency" INTEGER NOT NULL
+        )""",
+    "retrieval_scopes": """
+        CREATE TABLE IF NOT EXISTS "retrieval_scopes" (
+            "retrieval_id" BIGINT NOT NULL, "task" VARCHAR NOT NULL, "dataset" VARCHAR NOT NULL,
+            "detector_key" VARCHAR NOT NULL, "clip_key" VARCHAR NOT NULL, "camera" VARCHAR,
+            "computed_at" TIMESTAMP WITH TIME ZONE NOT NULL, PRIMARY KEY ("retrieval_id")
+        )""",
+    "retrieval_rows": """
+        CREATE TABLE IF NOT EXISTS "retrieval_rows" (
+            "retrieval_id" BIGINT NOT NULL, "episode_id" VARCHAR NOT NULL, "margin" FLOAT,
+            "detected" BOOLEAN NOT NULL, "retrieved" BOOLEAN NOT NULL, "step_index" INTEGER, "rank" INTEGER,
+            "score" FLOAT, "is_whole_image" BOOLEAN
+        )""",
+}
+
+
+def _migrate_6_to_7(con, warehouse) -> None:
+    """Format 7: frame_scores rows move under integer scopes (one per task, models, dataset and
+    camera, numbered in key order, stamped with their rows' latest computed_at), each with its
+    recency among its scope's frames of its episode (a row whose frame has no frame_keys row, which
+    no view showed, goes); retrievals rows likewise under one scope per (task, dataset, models,
+    camera) they name. The tables frame_scores and retrievals go (the views of those names replace
+    them when the views are made)."""
+    for table in ("frame_score_scopes", "frame_score_rows", "retrieval_scopes", "retrieval_rows"):
+        con.execute(FORMAT_TABLES[7][table])
+    con.execute(f"""
+        INSERT INTO frame_score_scopes
+        SELECT row_number() OVER (ORDER BY {_SCOPE_7}), {_SCOPE_7}, max("computed_at")
+        FROM frame_scores GROUP BY {_SCOPE_7}
+    """)
+    con.execute(f"""
+        INSERT INTO frame_score_rows
+        SELECT scopes.scope_id, scores.frame_id, scores.rank, scores.logit, scores.count_candidates,
+            scores.crop_sim_success, scores.crop_sim_failure, scores.crop_margin,
+            scores.frame_sim_success, scores.frame_sim_failure, scores.frame_margin,
+            row_number() OVER (PARTITION BY scopes.scope_id, keys.episode_id ORDER BY keys.step_index DESC) - 1
+        FROM frame_scores AS scores
+        JOIN frame_score_scopes AS scopes USING ({_SCOPE_7})
+        JOIN frame_keys AS keys ON keys.frame_id = scores.frame_id
+        ORDER BY scopes.scope_id, scores.frame_id
+    """)
+    con.execute("DROP TABLE frame_scores")
+    con.execute(f"""
+        INSERT INTO retrieval_scopes
+        SELECT row_number() OVER (ORDER BY {_RETRIEVAL_SCOPE_7}), {_RETRIEVAL_SCOPE_7}, max("computed_at")
+        FROM retrievals GROUP BY {_RETRIEVAL_SCOPE_7}
+    """)
+    con.execute("""
+        INSERT INTO retrieval_rows
+        SELECT scopes.retrieval_id, old.episode_id, old.margin, old.detected, old.retrieved, old.step_index,
+            old.rank, old.score, old.is_whole_image
+        FROM retrievals AS old
+        JOIN retrieval_scopes AS scopes
+            ON scopes.task = old.task AND scopes.dataset = old.dataset AND scopes.detector_key = old.detector_key
+            AND scopes.clip_key = old.clip_key AND scopes.camera IS NOT DISTINCT FROM old.camera
+        ORDER BY scopes.retrieval_id, old.episode_id
+    """)
+    con.execute("DROP TABLE retrievals")
+
+
 MIGRATIONS = {
     1: _migrate_1_to_2,
     2: _migrate_2_to_3,
     3: _migrate_3_to_4,
     4: _migrate_4_to_5,
     5: _migrate_5_to_6,
+    6: _migrate_6_to_7,
 }  # from version N to N + 1

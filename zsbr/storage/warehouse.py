@@ -35,7 +35,7 @@ from zsbr.storage import faults
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 6  # of the warehouse as a whole (zsbr.storage.db checks it on every open and migrates)
+FORMAT_VERSION = 7  # of the warehouse as a whole (zsbr.storage.db checks it on every open and migrates)
 PARTITION_FORMAT_VERSION = 2  # of a source partition's files (_SOURCE.json records it); 2: tables in parts
 READABLE_PARTITION_VERSIONS = (1, 2)  # 1 has only {table}.parquet, which 2 reads as a table of one part
 DEFAULT_ROOT = "warehouse"
