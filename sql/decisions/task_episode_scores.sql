@@ -3,7 +3,7 @@
 -- margin = the mean (aggregate = mean; last_n = 1 is the paper's last frame) or the max
 -- (aggregate = max) of the counted frames' margins (all window frames' when none counts, for
 -- inspection only); retrieved = some frame counts, no needed embedding is missing, and margin > 0;
--- detected = the object was found in some window frame (both named as in schemas/retrievals.json).
+-- detected = the object was found in some window frame (both named as in schemas/retrieval_rows.json).
 -- is_complete is false where a needed embedding is missing (see task_missing_crops); margin is
 -- then NULL: the decision is not guessed.
 -- step_index, rank, score, is_whole_image: the episode's latest cached frame (its window's last)
@@ -13,9 +13,14 @@ WITH window_frames AS (
     SELECT * FROM task_frame_scores WHERE is_in_window
 ),
 
+-- Grouped by the scoring's integer scope_id (one per task, models, dataset and camera) and the
+-- episode; the scope's key strings join back after: grouping by the strings themselves cost a
+-- retrieval as much as the rest of its SQL. A filter on a key still reaches the scan: DuckDB
+-- passes the scopes it selects down through the grouping as a filter on scope_id.
 episode_frames AS (
     SELECT
-        task, detector_key, clip_key, dataset, episode_id, camera,
+        scope_id,
+        episode_id,
         count(*) AS count_frames,
         count(*) FILTER (WHERE is_counted) AS count_counted_frames,
         count(*) FILTER (WHERE is_counted AND NOT is_embed_cached) AS count_missing_embeds,
@@ -31,11 +36,16 @@ episode_frames AS (
         avg(margin) AS mean_margin,
         max(margin) AS max_margin
     FROM window_frames
-    GROUP BY task, detector_key, clip_key, dataset, episode_id, camera
+    GROUP BY scope_id, episode_id
 ),
 
 margins AS (
     SELECT
+        scopes.task,
+        scopes.detector_key,
+        scopes.clip_key,
+        scopes.dataset,
+        scopes.camera,
         episode_frames.*,
         task_settings.aggregate,
         task_settings.last_n,
@@ -45,6 +55,7 @@ margins AS (
             ELSE coalesce(mean_counted_margin, mean_margin)
         END AS margin
     FROM episode_frames
+    JOIN frame_score_scopes AS scopes USING (scope_id)
     JOIN task_settings USING (task)
 )
 

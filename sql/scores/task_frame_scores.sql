@@ -13,7 +13,8 @@
 -- NULL), whose margins its score aggregation combines; recency = 0 for the latest (frame_scores
 -- carries it: ranking each episode's frames here, by the keys' strings, was a retrieval's costliest
 -- step).
--- computed_at: when the scores were computed (a later embed or fill shows after the next scoring).
+-- computed_at: when the scores were computed (a later embed or fill shows after the next scoring);
+-- scope_id: that scoring's frame_score_scopes row, which stands for the first four keys and camera.
 CREATE OR REPLACE VIEW task_frame_scores AS
 WITH scored AS (
     SELECT
@@ -61,5 +62,6 @@ SELECT
     CASE WHEN is_whole_image THEN frame_sim_success ELSE crop_sim_success END AS sim_success,
     CASE WHEN is_whole_image THEN frame_sim_failure ELSE crop_sim_failure END AS sim_failure,
     CASE WHEN is_whole_image THEN frame_margin ELSE crop_margin END AS margin,
-    computed_at
+    computed_at,
+    scope_id
 FROM decided;

@@ -247,7 +247,7 @@ def test_frame_scores_are_the_same_on_one_thread_and_on_several(tmp_path, monkey
     warehouse = Warehouse(tmp_path / "w")
     rng = np.random.default_rng(11)
     write_cache(warehouse, rng, vector_dtype)
-    query = "SELECT * EXCLUDE (computed_at) FROM frame_scores ORDER BY frame_id"
+    query = "SELECT * EXCLUDE (computed_at, scope_id) FROM frame_scores ORDER BY frame_id"
     rows = {}
     with db.write(warehouse) as con:
         add_peg_task(con, rng)

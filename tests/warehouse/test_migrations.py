@@ -177,7 +177,9 @@ def test_a_format_6_warehouse_keeps_its_frame_scores_under_scopes(warehouse):
         (2, 1, 1),
         (2, 3, 0),
     ]
-    view = rows(warehouse, "SELECT * EXCLUDE (recency, computed_at) FROM frame_scores ORDER BY task, frame_id")
+    view = rows(
+        warehouse, "SELECT * EXCLUDE (recency, computed_at, scope_id) FROM frame_scores ORDER BY task, frame_id"
+    )
     assert view == [row[:-1] for row in sorted(scored, key=lambda row: (row[0], row[5])) if row[5] != 4]
     assert rows(warehouse, "SELECT count(*) FROM duckdb_tables() WHERE table_name = 'frame_scores'") == [(0,)]
 
