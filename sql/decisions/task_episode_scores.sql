@@ -41,11 +41,7 @@ episode_frames AS (
 
 margins AS (
     SELECT
-        scopes.task,
-        scopes.detector_key,
-        scopes.clip_key,
-        scopes.dataset,
-        scopes.camera,
+        scopes.* EXCLUDE (scope_id, computed_at),  -- the scope's keys: task, detector_key, clip_key, dataset, camera
         episode_frames.*,
         task_settings.aggregate,
         task_settings.last_n,
